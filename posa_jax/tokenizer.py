@@ -40,3 +40,18 @@ class ByteTokenizer:
                     f"config.model.text.context_length")
             out[i, : len(ids)] = ids
         return out
+
+
+def make_tokenizer(config):
+    """The tokenizer named by ``config.model.tokenizer`` ("byte" or "clip")."""
+    kind = config.model.tokenizer
+    ctx = config.model.text.context_length
+    if kind == "byte":
+        return ByteTokenizer(ctx)
+    if kind == "clip":
+        if not config.pretrained.clip:
+            raise ValueError("config.model.tokenizer='clip' needs the CLIP folder: pass "
+                             "--config.pretrained.clip=/path/to/clip-vit-base-patch16")
+        from posa_jax.weights import load_clip_tokenizer
+        return load_clip_tokenizer(config.pretrained.clip, context_length=ctx)
+    raise ValueError(f"config.model.tokenizer={kind!r}; valid: 'byte', 'clip'")

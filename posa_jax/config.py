@@ -1,0 +1,172 @@
+"""The configuration schema: one place that names every key a run may set.
+
+Config files under ``configs/`` start from ``base_config()`` and override values; the command
+line overrides them again (``--config.train.batch_size=64``). ``validate_config`` rejects keys the
+schema does not know (a typo would otherwise be ignored silently) and values of the wrong type,
+naming the key and the valid alternatives.
+
+Sections:
+  model   the policy's architecture (encoders, anchor head, flow transformer, refine mode)
+  loss    anchor-loss and flow-loss constants and the ablation switches
+  optim   AdamW, schedule, clipping, anchor-only warm-up, per-module freezing
+  train   batch size, steps, precision, logging and checkpoint cadence
+  pretrained  local Hugging Face folders for CLIP and DINOv2 weights
+Other sections (``sim``, ``data``, ``eval``) belong to the world and the pipeline; their
+schemas live with their modules and are merged in by the config files that use them.
+"""
+
+from __future__ import annotations
+
+import difflib
+
+import ml_collections
+
+REFINE_MODES = ("union", "task", "end", "max", "none")
+BACKBONES = ("dino", "clip")
+
+
+def vit_config(style: str, image_size: int, patch_size: int, width: int, depth: int,
+               num_heads: int, mlp_dim: int, embed_dim: int = 0) -> ml_collections.ConfigDict:
+    """Keyword arguments of ``posa_jax.models.vit.ViT`` (see its docstring)."""
+    return ml_collections.ConfigDict(dict(
+        style=style, image_size=image_size, patch_size=patch_size, width=width, depth=depth,
+        num_heads=num_heads, mlp_dim=mlp_dim, embed_dim=embed_dim,
+        layer_norm_eps=1e-5 if style == "clip" else 1e-6, layer_scale_init=1.0))
+
+
+def text_config(vocab_size: int, context_length: int, width: int, depth: int, num_heads: int,
+                mlp_dim: int, embed_dim: int, eos_token_id: int) -> ml_collections.ConfigDict:
+    """Keyword arguments of ``posa_jax.models.text.TextEncoder``."""
+    return ml_collections.ConfigDict(dict(
+        vocab_size=vocab_size, context_length=context_length, width=width, depth=depth,
+        num_heads=num_heads, mlp_dim=mlp_dim, embed_dim=embed_dim, eos_token_id=eos_token_id,
+        layer_norm_eps=1e-5))
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """The schema with the `tiny` values: a CPU-sized policy on 32 px images."""
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+
+    c.model = ml_collections.ConfigDict()
+    m = c.model
+    m.image_size = 32              # H = W of every camera image
+    m.num_cameras = 2              # head, wrist
+    m.state_dim = 17
+    m.action_dim = 17
+    m.chunk = 30                   # action chunk H
+    m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)
+    m.end_query = "gripper"        # the end-effector query text f_e
+    m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
+    m.refine = "union"             # how M_task and M_end combine before F_ref = M * F_DINO
+    m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
+                         mlp_dim=64, embed_dim=32, eos_token_id=257)
+    m.clip_vision = vit_config("clip", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64,
+                               embed_dim=32)
+    m.dino = vit_config("dinov2", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64)
+    m.anchor = ml_collections.ConfigDict(dict(dim=32, num_heads=2, bias_init=-2.0))
+    m.flow = ml_collections.ConfigDict(dict(width=32, depth=2, num_heads=2, mlp_ratio=4,
+                                            dropout=0.0, causal=False))
+
+    # Local Hugging Face folders (configs/paper.py); empty = random initialisation.
+    c.pretrained = ml_collections.ConfigDict(dict(clip="", dino=""))
+
+    c.loss = ml_collections.ConfigDict()
+    lo = c.loss
+    lo.alpha = 0.5                 # L_anchor = alpha * L_f + (1 - alpha) * L_c
+    lo.lam = 1.0                   # L_total = L_action + lam * L_anchor
+    lo.focal_gamma = 2.0
+    lo.sigma_task = 0.1            # fraction of the image's shorter side
+    lo.sigma_end = 1.0 / 15.0
+    lo.pos_threshold = 0.7         # positive patches: F > 0.7
+    lo.log_tau_init = -2.302585    # tau = exp(theta) = 0.1 at init
+    lo.flow_beta_a = 1.5
+    lo.flow_beta_b = 1.0
+    lo.flow_t_min = 0.001
+    lo.flow_t_max = 1.0
+    # The paper's Beta(1.5, 1) comes from openpi/SmolVLA, whose t = 1 is noise; in the paper's
+    # own equation tau = 1 is data. False reads the paper literally (more mass near data);
+    # True samples 1 - tau (more mass near noise, openpi's emphasis).
+    lo.flow_time_mirror = False
+    lo.flow_steps = 10             # Euler steps at inference
+    # Ablations (paper Table 4): each switch removes one piece from the computed graph.
+    lo.use_anchor_loss = True
+    lo.use_contrastive = True
+    lo.use_end_branch = True
+
+    c.optim = ml_collections.ConfigDict()
+    o = c.optim
+    o.lr = 3e-4
+    o.b1 = 0.95
+    o.b2 = 0.999
+    o.eps = 1e-8
+    o.weight_decay = 1e-6
+    o.warmup_steps = 2000
+    o.total_steps = 200_000        # cosine decay horizon
+    o.min_lr_ratio = 0.0
+    o.clip_norm = 1.0
+    o.anchor_warmup_steps = 20_000  # anchor-loss-only stage before joint training
+    o.freeze = ""                  # comma-separated top-level modules: "dino,clip_vision,text"
+
+    c.train = ml_collections.ConfigDict()
+    t = c.train
+    t.batch_size = 16
+    t.num_steps = 200_000
+    t.compute_dtype = "float32"    # "bfloat16": bf16 compute, fp32 params
+    t.log_every = 50
+    t.checkpoint_every = 1000
+    t.keep_checkpoints = 3
+    t.val_every = 1000
+    t.val_batches = 4
+    t.wandb = False
+    return c
+
+
+def _keys(cfg: ml_collections.ConfigDict, prefix: str = "") -> dict[str, object]:
+    out = {}
+    for k, v in cfg.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, ml_collections.ConfigDict):
+            out.update(_keys(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def validate_config(cfg: ml_collections.ConfigDict,
+                    schema: ml_collections.ConfigDict | None = None) -> None:
+    """Raise ``ValueError`` for keys of ``cfg`` under the model/loss/optim/train sections that the
+    schema does not define, for values of the wrong type, and for invalid enum values."""
+    schema = base_config() if schema is None else schema
+    known = _keys(schema)
+    sections = {k.split(".")[0] for k in known if "." in k}
+    for key, value in _keys(cfg).items():
+        if key.split(".")[0] not in sections:
+            continue
+        if key not in known:
+            near = difflib.get_close_matches(key, list(known), n=3)
+            raise ValueError(f"unknown config key {key!r}" +
+                             (f"; did you mean {', '.join(map(repr, near))}?" if near else
+                              f"; valid keys of that section: "
+                              f"{sorted(k for k in known if k.startswith(key.rsplit('.', 1)[0]))}"))
+        ref = known[key]
+        numeric = (int, float)
+        if isinstance(ref, bool) != isinstance(value, bool) or (
+                not isinstance(ref, bool) and isinstance(ref, numeric)
+                and not isinstance(value, numeric)) or (isinstance(ref, str)
+                                                        and not isinstance(value, str)):
+            raise ValueError(f"config key {key!r} expects {type(ref).__name__}, "
+                             f"got {value!r} ({type(value).__name__})")
+    m = cfg.model
+    if m.refine not in REFINE_MODES:
+        raise ValueError(f"config.model.refine={m.refine!r}; valid: {REFINE_MODES}")
+    if m.vision_backbone not in BACKBONES:
+        raise ValueError(f"config.model.vision_backbone={m.vision_backbone!r}; valid: {BACKBONES}")
+    if cfg.train.compute_dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"config.train.compute_dtype={cfg.train.compute_dtype!r}; "
+                         "valid: 'float32', 'bfloat16'")
+    for name in ("clip_vision", "dino"):
+        v = m[name]
+        if m.image_size % v.patch_size:
+            raise ValueError(f"config.model.image_size={m.image_size} is not a multiple of "
+                             f"config.model.{name}.patch_size={v.patch_size}")

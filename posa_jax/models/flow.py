@@ -1,0 +1,144 @@
+"""Rectified-flow action transformer and its Euler sampler.
+
+Shape of the network (Diffusion Policy's transformer, trained with flow matching instead of
+denoising, as the paper says): the observation tokens plus a time token form the memory; the
+H action tokens (noisy chunk x_tau, one token per step) pass through ``depth`` pre-norm decoder
+blocks of self-attention, cross-attention to the memory and an MLP, then a linear head gives
+the velocity. Defaults: depth 8, 4 heads, width 256 (Diffusion Policy's sizes). Self-attention
+over the chunk is bidirectional by default (``causal`` switches to Diffusion Policy's mask;
+a flow field has no reason to be causal in the chunk index).
+
+The last block's cross-attention weights averaged over heads are sown into the
+``intermediates`` collection as ``cross_attn_weights`` [B, T, S] (paper Figure 3).
+
+Time convention (paper): x_tau = (1 - tau) z0 + tau A, tau = 0 is noise and tau = 1 data;
+``euler_sample`` integrates dx/dtau = v from 0 to 1 in equal steps.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
+    """Sinusoidal embedding of tau in [0, 1] (scaled by 1000 like diffusion steps): [B] -> [B, dim]."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = 1000.0 * tau.astype(jnp.float32)[:, None] * freqs[None]
+    emb = jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
+    return jnp.pad(emb, ((0, 0), (0, dim - 2 * half)))
+
+
+class Attention(nn.Module):
+    """Multi-head attention: x [B, T, D] attends over kv [B, S, D]; returns ([B, T, D], w [B, T, S]
+    head-averaged weights when ``return_weights``)."""
+
+    num_heads: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, kv, mask=None, return_weights: bool = False):
+        d = x.shape[-1]
+        hd = d // self.num_heads
+        dense = lambda name: nn.DenseGeneral((self.num_heads, hd), dtype=self.dtype, name=name)
+        q, k, v = dense("query")(x), dense("key")(kv), dense("value")(kv)
+        logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32)
+        logits = logits / math.sqrt(hd)
+        if mask is not None:
+            logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+        w = jax.nn.softmax(logits, axis=-1)
+        out = jnp.einsum("bhts,bshd->bthd", w.astype(self.dtype), v)
+        out = nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(out)
+        return out, (w.mean(axis=1) if return_weights else None)
+
+
+class DecoderBlock(nn.Module):
+    """Pre-norm block: self-attention, cross-attention to memory, MLP. x [B,T,D], mem [B,S,D]."""
+
+    num_heads: int
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+    causal: bool = False
+    sow_cross: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mem, deterministic: bool = True):
+        t = x.shape[1]
+        mask = jnp.tril(jnp.ones((t, t), bool))[None, None] if self.causal else None
+        drop = nn.Dropout(self.dropout, deterministic=deterministic)
+        h = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
+        h, _ = Attention(self.num_heads, self.dtype, name="self_attn")(h, h, mask)
+        x = x + drop(h)
+        h, w = Attention(self.num_heads, self.dtype, name="cross_attn")(
+            nn.LayerNorm(dtype=self.dtype, name="ln2")(x), mem, return_weights=self.sow_cross)
+        if self.sow_cross:
+            self.sow("intermediates", "cross_attn_weights", w)
+        x = x + drop(h)
+        d = x.shape[-1]
+        h = nn.LayerNorm(dtype=self.dtype, name="ln3")(x)
+        h = nn.Dense(self.mlp_ratio * d, dtype=self.dtype, name="fc1")(h)
+        h = nn.Dense(d, dtype=self.dtype, name="fc2")(nn.gelu(h))
+        return x + drop(h)
+
+
+class FlowTransformer(nn.Module):
+    """Velocity field v(x_tau, tau | obs).
+
+    Attributes: width, depth, num_heads, mlp_ratio, dropout, causal (see module docstring),
+    action_dim A, chunk T.
+    """
+
+    action_dim: int
+    chunk: int
+    width: int = 256
+    depth: int = 8
+    num_heads: int = 4
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+    causal: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x_tau: jnp.ndarray, tau: jnp.ndarray, obs_tokens: jnp.ndarray,
+                 deterministic: bool = True) -> jnp.ndarray:
+        """x_tau [B, T, A], tau [B], obs_tokens [B, S, D_obs] -> velocity [B, T, A] float32."""
+        b, t, a = x_tau.shape
+        if (t, a) != (self.chunk, self.action_dim):
+            raise ValueError(f"action chunk has shape [{t}, {a}], expected "
+                             f"[{self.chunk}, {self.action_dim}] (config.model.chunk, action_dim)")
+        d = self.width
+        temb = timestep_embedding(tau, d)
+        temb = nn.Dense(d, dtype=self.dtype, name="time_fc2")(
+            nn.gelu(nn.Dense(4 * d, dtype=self.dtype, name="time_fc1")(temb)))
+        mem = nn.Dense(d, dtype=self.dtype, name="obs_proj")(obs_tokens)
+        mem = jnp.concatenate([temb[:, None].astype(mem.dtype), mem], axis=1)
+        mem_pos = self.param("memory_pos", nn.initializers.normal(0.02), (mem.shape[1], d))
+        mem = nn.LayerNorm(dtype=self.dtype, name="mem_norm")(mem + mem_pos.astype(mem.dtype))
+        x = nn.Dense(d, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype))
+        pos = self.param("action_pos", nn.initializers.normal(0.02), (t, d))
+        x = x + pos.astype(x.dtype)
+        for i in range(self.depth):
+            x = DecoderBlock(self.num_heads, self.mlp_ratio, self.dropout, self.causal,
+                             sow_cross=(i == self.depth - 1), dtype=self.dtype,
+                             name=f"block{i}")(x, mem, deterministic)
+        x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
+        return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
+
+
+def euler_sample(velocity_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
+                 z0: jnp.ndarray, num_steps: int) -> jnp.ndarray:
+    """Integrate dx/dtau = velocity_fn(x, tau) from tau = 0 (x = z0) to tau = 1 with
+    ``num_steps`` equal Euler steps. z0 [B, ...]; velocity_fn gets tau [B]. Returns x_1."""
+    dt = 1.0 / num_steps
+
+    def body(k, x):
+        tau = jnp.full((x.shape[0],), k * dt, jnp.float32)
+        return x + dt * velocity_fn(x, tau).astype(x.dtype)
+
+    return jax.lax.fori_loop(0, num_steps, body, z0)

@@ -1,0 +1,310 @@
+"""PosAPolicy: encoders -> anchor maps -> refined DINOv2 tokens -> rectified-flow actions.
+
+Two entry points, both pure functions of a parameter tree (openpi's model contract):
+``compute_loss(model, params, batch, rng, ...)`` and ``sample_actions(model, params, obs, rng)``.
+
+Data flow (paper section 3) for a batch of B samples with C cameras:
+  f_x    = CLIP-text(instruction)                   [B, Dt]
+  f_e    = CLIP-text("gripper")                     [Dt]
+  F_I    = CLIP-vision(images).patch_tokens         [B, C, N, Dv]   N = CLIP patch grid
+  logits = AnchorHead([f_x, f_e], F_I)              [B, Q, C, N]    Q = 2 (1 without end branch)
+  M      = combine(sigmoid(logits)) resized to the DINOv2 grid       [B, C, Nd]
+  F_ref  = M * DINOv2(images).patch_tokens          [B, C, Nd, Dd]
+  obs    = [proj(F_ref) + camera embedding; proj(f_x); proj(state)]  [B, C*Nd + 2, W]
+  v      = FlowTransformer(x_tau, tau, obs)         [B, T, A]
+
+Refine modes (``config.model.refine``): "union" M = 1 - (1 - M_task)(1 - M_end) (default: the
+paper's Figure 3 shows a single map M_t covering both the object and the gripper, which is the
+union of the two supervised regions; the probabilistic OR keeps gradients to both maps), "max",
+"task", "end", and "none" (M = 1: the uniform-perception baseline). With
+``vision_backbone="clip"`` (the paper's LIBERO variant) F_ref = M * F_I and no DINOv2 is built.
+Gradients of the action loss flow through M into the anchor head (the paper does not stop them).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from posa_jax import anchors, losses
+from posa_jax.models.anchor import AnchorHead
+from posa_jax.models.flow import FlowTransformer, euler_sample
+from posa_jax.models.text import TextEncoder
+from posa_jax.models.vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD, ViT, \
+    normalize_images
+
+
+def _grid(image_size: int, patch: int) -> tuple[int, int]:
+    return image_size // patch, image_size // patch
+
+
+def combine_maps(maps: jnp.ndarray, mode: str) -> jnp.ndarray:
+    """maps [B, Q, C, N] in [0, 1] -> [B, C, N] per ``mode`` (module docstring)."""
+    task = maps[:, 0]
+    end = maps[:, 1] if maps.shape[1] > 1 else None
+    if mode == "none":
+        return jnp.ones_like(task)
+    if mode == "task" or end is None:
+        return task
+    if mode == "end":
+        return end
+    if mode == "max":
+        return jnp.maximum(task, end)
+    if mode == "union":
+        return 1.0 - (1.0 - task) * (1.0 - end)
+    raise ValueError(f"unknown refine mode {mode!r}")
+
+
+def resize_maps(m: jnp.ndarray, src: tuple[int, int], dst: tuple[int, int]) -> jnp.ndarray:
+    """[B, C, src_h*src_w] -> [B, C, dst_h*dst_w], bilinear (identity when the grids match)."""
+    if src == dst:
+        return m
+    b, c, _ = m.shape
+    out = jax.image.resize(m.reshape(b, c, *src), (b, c, *dst), method="bilinear")
+    return out.reshape(b, c, dst[0] * dst[1])
+
+
+class PosAPolicy(nn.Module):
+    """The PosA-VLA policy. ``config`` is the run config (model and loss sections are read);
+    ``end_query_tokens`` the tokenized end-effector query (``config.model.end_query``)."""
+
+    config: ml_collections.FrozenConfigDict
+    end_query_tokens: tuple[int, ...]
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        m, lo = self.config.model, self.config.loss
+        self.text = TextEncoder(**m.text, dtype=self.dtype)
+        self.clip_vision = ViT(**m.clip_vision, dtype=self.dtype)
+        if m.vision_backbone == "dino":
+            self.dino = ViT(**m.dino, dtype=self.dtype)
+        self.num_queries = 2 if lo.use_end_branch else 1
+        self.anchor_head = AnchorHead(m.anchor.dim, m.anchor.num_heads, self.num_queries,
+                                      m.anchor.bias_init, dtype=self.dtype)
+        w = m.flow.width
+        self.visual_proj = nn.Dense(w, dtype=self.dtype)
+        self.text_proj = nn.Dense(w, dtype=self.dtype)
+        self.state_proj = nn.Dense(w, dtype=self.dtype)
+        self.camera_embed = self.param("camera_embed", nn.initializers.normal(0.02),
+                                       (m.num_cameras, w))
+        self.flow = FlowTransformer(m.action_dim, m.chunk, dtype=self.dtype, **m.flow)
+        self.log_tau = self.param("log_tau", nn.initializers.constant(lo.log_tau_init), ())
+
+    # -- grids -------------------------------------------------------------------------------
+    @property
+    def clip_grid(self) -> tuple[int, int]:
+        return _grid(self.config.model.image_size, self.config.model.clip_vision.patch_size)
+
+    @property
+    def visual_grid(self) -> tuple[int, int]:
+        m = self.config.model
+        return self.clip_grid if m.vision_backbone == "clip" else _grid(m.image_size,
+                                                                        m.dino.patch_size)
+
+    # -- forward pieces ----------------------------------------------------------------------
+    def encode(self, images: jnp.ndarray, tokens: jnp.ndarray) -> dict[str, jnp.ndarray]:
+        """images uint8 [B, C, H, W, 3], tokens int32 [B, L] -> dict of f_x [B, Dt],
+        f_e [Dt], clip_patches [B, C, N, Dv], anchor_logits [B, Q, C, N],
+        refined [B, C, Nd, Dd]."""
+        m = self.config.model
+        b, c = images.shape[:2]
+        flat = images.reshape(b * c, *images.shape[2:])
+        f_i = self.clip_vision(normalize_images(flat, CLIP_MEAN, CLIP_STD))["patch_tokens"]
+        f_i = f_i.reshape(b, c, *f_i.shape[1:])
+        f_x = self.text(tokens)["embed"]
+        f_e = self.text(jnp.asarray(self.end_query_tokens, jnp.int32)[None])["embed"][0]
+        queries = f_x[:, None] if self.num_queries == 1 else jnp.stack(
+            [f_x, jnp.broadcast_to(f_e, f_x.shape)], axis=1)
+        logits = self.anchor_head(queries, f_i)
+        if m.vision_backbone == "dino":
+            f_v = self.dino(normalize_images(flat, IMAGENET_MEAN, IMAGENET_STD))["patch_tokens"]
+            f_v = f_v.reshape(b, c, *f_v.shape[1:])
+        else:
+            f_v = f_i
+        weights = combine_maps(jax.nn.sigmoid(logits), m.refine)
+        weights = resize_maps(weights, self.clip_grid, self.visual_grid)
+        refined = weights[..., None].astype(f_v.dtype) * f_v
+        return dict(f_x=f_x, f_e=f_e, clip_patches=f_i, anchor_logits=logits, refined=refined,
+                    refine_weights=weights)
+
+    def observation_tokens(self, images, tokens, state) -> jnp.ndarray:
+        """-> obs tokens [B, C*Nd + 2, W] (and the encoder outputs, see ``encode``)."""
+        enc = self.encode(images, tokens)
+        return self._obs_from(enc, state), enc
+
+    def _obs_from(self, enc, state):
+        vis = self.visual_proj(enc["refined"]) + self.camera_embed[None, :, None].astype(
+            self.dtype)
+        b = vis.shape[0]
+        vis = vis.reshape(b, -1, vis.shape[-1])
+        txt = self.text_proj(enc["f_x"])[:, None]
+        st = self.state_proj(state.astype(jnp.float32))[:, None]
+        return jnp.concatenate([vis, txt.astype(vis.dtype), st.astype(vis.dtype)], axis=1)
+
+    def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True):
+        """x_tau [B, T, A], tau [B], obs [B, S, W] -> v [B, T, A] float32."""
+        return self.flow(x_tau, tau, obs_tokens, deterministic)
+
+    def __call__(self, images, tokens, state, x_tau, tau, deterministic: bool = True):
+        obs, enc = self.observation_tokens(images, tokens, state)
+        return self.velocity(x_tau, tau, obs, deterministic), enc
+
+    def loss_terms(self, batch: dict, z0: jnp.ndarray, tau: jnp.ndarray,
+                   deterministic: bool = True) -> dict[str, jnp.ndarray]:
+        """Unweighted loss terms for a training batch (keys: ``posa_jax.models.policy.BATCH_KEYS``).
+
+        Returns dict(action, focal, contrastive) scalars plus diagnostics."""
+        m, lo = self.config.model, self.config.loss
+        obs, enc = self.observation_tokens(batch["images"], batch["tokens"], batch["state"])
+        x_tau, v_target = losses.flow_interpolate(z0, batch["actions"], tau)
+        v = self.velocity(x_tau, tau, obs, deterministic)
+        action = losses.flow_loss(v, v_target, batch["action_mask"])
+
+        size = m.image_size
+        tgt = anchors.anchor_targets(batch["ee_pos"], batch["task_point"], batch["task_valid"],
+                                     batch["cam_K"], batch["cam_pose"], (size, size),
+                                     self.clip_grid, lo.sigma_task, lo.sigma_end)
+        b, q, c, n = enc["anchor_logits"].shape
+        maps = [tgt["task"].reshape(b, c, n)]
+        valid = [tgt["task_valid"]]
+        if q == 2:
+            maps.append(tgt["end"].reshape(b, c, n))
+            valid.append(tgt["end_valid"])
+        maps, valid = jnp.stack(maps, 1), jnp.stack(valid, 1)  # [B,Q,C,N], [B,Q,C]
+        logits = enc["anchor_logits"].astype(jnp.float32)
+        focal = losses.focal_loss_with_logits(logits, maps, mask=valid[..., None],
+                                              gamma=lo.focal_gamma)
+
+        f_i = enc["clip_patches"].astype(jnp.float32).reshape(b, c * n, -1)
+        v_obj, obj_ok = anchors.positive_mean(f_i, maps[:, 0].reshape(b, c * n),
+                                              lo.pos_threshold)
+        f_x = enc["f_x"].astype(jnp.float32)
+        if q == 2:
+            v_end, end_ok = anchors.positive_mean(f_i, maps[:, 1].reshape(b, c * n),
+                                                  lo.pos_threshold)
+            f_e = enc["f_e"].astype(jnp.float32)
+        else:
+            v_end, end_ok = jnp.zeros_like(v_obj), jnp.zeros_like(obj_ok)
+            f_e = jnp.zeros_like(f_x[0])
+        z = losses.contrastive_embeddings(f_x, f_e, v_end, end_ok, v_obj, obj_ok)
+        # Rows with neither visual cue carry only f_x; they are left out of the pairs.
+        contrastive = losses.contrastive_loss(z, instruction_groups(batch["tokens"]),
+                                              self.log_tau, valid=obj_ok | end_ok)
+        return dict(action=action, focal=focal, contrastive=contrastive,
+                    tau=jnp.exp(self.log_tau), obj_positive=obj_ok.mean(),
+                    task_valid=valid[:, 0].mean())
+
+
+BATCH_KEYS = {
+    # name: (dtype kind, shape after the batch dim; symbols resolved by ``expected_shapes``)
+    "images": ("uint8", ("C", "H", "W", 3)),
+    "tokens": ("int32", ("L",)),
+    "state": ("float32", ("S",)),
+    "actions": ("float32", ("T", "A")),
+    "action_mask": ("bool", ("T",)),
+    "ee_pos": ("float32", (3,)),
+    "task_point": ("float32", (3,)),
+    "task_valid": ("bool", ()),
+    "cam_K": ("float32", ("C", 3, 3)),
+    "cam_pose": ("float32", ("C", 4, 4)),
+}
+OBS_KEYS = ("images", "tokens", "state")
+
+
+def instruction_groups(tokens: jnp.ndarray) -> jnp.ndarray:
+    """tokens [B, L] -> int32 [B]: index of the first row with the same instruction."""
+    same = jnp.all(tokens[:, None, :] == tokens[None, :, :], axis=-1)
+    return jnp.argmax(same, axis=1).astype(jnp.int32)
+
+
+def _symbols(config) -> dict[str, int]:
+    m = config.model
+    return dict(C=m.num_cameras, H=m.image_size, W=m.image_size, S=m.state_dim, T=m.chunk,
+                A=m.action_dim, L=m.text.context_length)
+
+
+def validate_inputs(config, arrays: dict, keys) -> None:
+    """Shape and dtype checks with messages naming the field and the expected value. Shapes
+    are static, so this also runs (once, at trace time) inside jit."""
+    sym = _symbols(config)
+    for key in keys:
+        if key not in arrays:
+            raise ValueError(f"missing input {key!r}; expected keys {list(keys)}")
+        kind, shape = BATCH_KEYS[key]
+        x = arrays[key]
+        want = tuple(sym.get(s, s) for s in shape)
+        got = tuple(x.shape[1:])
+        if key == "tokens":
+            if len(got) != 1 or got[0] > sym["L"]:
+                raise ValueError(f"input 'tokens' has shape {tuple(x.shape)}; expected [B, L] "
+                                 f"with L <= text context_length {sym['L']}")
+        elif got != want:
+            raise ValueError(f"input {key!r} has shape {tuple(x.shape)}; expected [B, "
+                             f"{', '.join(map(str, want))}] (from config.model)")
+        if kind == "uint8" and x.dtype != jnp.uint8:
+            raise ValueError(f"input {key!r} must be uint8 pixels in [0, 255], got {x.dtype}")
+
+
+def build_policy(config, end_query_tokens) -> PosAPolicy:
+    """The policy module for a run config (compute dtype from ``config.train.compute_dtype``)."""
+    dtype = jnp.bfloat16 if config.train.compute_dtype == "bfloat16" else jnp.float32
+    frozen = ml_collections.FrozenConfigDict(
+        {"model": config.model.to_dict(), "loss": config.loss.to_dict()})
+    return PosAPolicy(frozen, tuple(int(t) for t in end_query_tokens), dtype)
+
+
+def init_params(model: PosAPolicy, rng: jax.Array, batch_size: int = 1):
+    """Random parameters from dummy inputs of the configured shapes."""
+    sym = _symbols(model.config)
+    images = jnp.zeros((batch_size, sym["C"], sym["H"], sym["W"], 3), jnp.uint8)
+    tokens = jnp.zeros((batch_size, sym["L"]), jnp.int32)
+    state = jnp.zeros((batch_size, sym["S"]), jnp.float32)
+    x = jnp.zeros((batch_size, sym["T"], sym["A"]), jnp.float32)
+    tau = jnp.zeros((batch_size,), jnp.float32)
+    return model.init(rng, images, tokens, state, x, tau)["params"]
+
+
+def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
+                 action_weight: jnp.ndarray | float = 1.0, train: bool = False):
+    """L_total = w_action * L_action + lam * (alpha * L_f + (1 - alpha) * L_c).
+
+    ``action_weight`` is 0 during the anchor-only warm-up. The ablation switches
+    (``config.loss.use_anchor_loss``, ``use_contrastive``) remove terms from the graph.
+    Returns (loss, metrics)."""
+    lo = model.config.loss
+    validate_inputs(model.config, batch, tuple(BATCH_KEYS))
+    rng_noise, rng_tau, rng_drop = jax.random.split(rng, 3)
+    actions = batch["actions"]
+    z0 = jax.random.normal(rng_noise, actions.shape, jnp.float32)
+    tau = losses.sample_flow_time(rng_tau, actions.shape[:1], lo.flow_beta_a, lo.flow_beta_b,
+                                  lo.flow_t_min, lo.flow_t_max, mirror=lo.flow_time_mirror)
+    terms = model.apply({"params": params}, batch, z0, tau, not train,
+                        method=PosAPolicy.loss_terms, rngs={"dropout": rng_drop})
+    contrastive = terms["contrastive"] if lo.use_contrastive else jnp.zeros(())
+    anchor = losses.anchor_loss(terms["focal"], contrastive, lo.alpha) if lo.use_anchor_loss \
+        else jnp.zeros(())
+    loss = losses.total_loss(action_weight * terms["action"], anchor, lo.lam)
+    metrics = dict(terms, anchor=anchor, loss=loss)
+    return loss, metrics
+
+
+def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
+                   num_steps: int | None = None) -> jnp.ndarray:
+    """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
+    (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``)."""
+    validate_inputs(model.config, obs, OBS_KEYS)
+    m = model.config.model
+    steps = num_steps or model.config.loss.flow_steps
+    variables = {"params": params}
+    obs_tokens, _ = model.apply(variables, obs["images"], obs["tokens"], obs["state"],
+                                method=PosAPolicy.observation_tokens)
+    z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, m.action_dim), jnp.float32)
+
+    def velocity(x, tau):
+        return model.apply(variables, x, tau, obs_tokens, method=PosAPolicy.velocity)
+
+    return euler_sample(velocity, z0, steps)

@@ -1,0 +1,92 @@
+"""The optimizer and the one jit-compiled train step.
+
+- AdamW (paper: lr 3e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6) behind global-norm
+  gradient clipping, with linear warm-up then cosine decay.
+- Per-module freezing: ``config.optim.freeze = "dino,clip_vision"`` routes those top-level
+  parameter subtrees to ``optax.set_to_zero`` (no update, no optimizer moments).
+- The anchor-only warm-up stage (paper: 20k of 200k steps) is a weight on the action loss
+  computed from the step counter inside the step, so both stages share one compiled function.
+- Mixed precision: parameters and optimizer state are float32; ``config.train.compute_dtype``
+  sets the modules' compute dtype (bf16 matmuls, float32 losses).
+- The step's randomness is ``fold_in(state.rng, state.step)``: a resumed run draws exactly the
+  numbers an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from posa_jax.models.policy import PosAPolicy, compute_loss
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jnp.ndarray        # int32 []
+    params: Any
+    opt_state: Any
+    rng: jax.Array           # base key; the step's key is fold_in(rng, step)
+
+
+def learning_rate(optim) -> optax.Schedule:
+    """Linear warm-up from 0 to ``lr`` over ``warmup_steps``, cosine to ``lr * min_lr_ratio`` at
+    ``total_steps``."""
+    warmup = max(int(optim.warmup_steps), 0)
+    total = max(int(optim.total_steps), warmup + 1)
+    return optax.warmup_cosine_decay_schedule(0.0, optim.lr, warmup, total,
+                                              optim.lr * optim.min_lr_ratio)
+
+
+def frozen_modules(optim, params) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in optim.freeze.split(",") if n.strip())
+    unknown = [n for n in names if n not in params]
+    if unknown:
+        raise ValueError(f"config.optim.freeze names {unknown}, which are not modules of this "
+                         f"policy; valid: {sorted(params)}")
+    return names
+
+
+def make_optimizer(optim, params) -> optax.GradientTransformation:
+    frozen = frozen_modules(optim, params)
+    adamw = optax.chain(
+        optax.clip_by_global_norm(optim.clip_norm),
+        optax.adamw(learning_rate(optim), b1=optim.b1, b2=optim.b2, eps=optim.eps,
+                    weight_decay=optim.weight_decay))
+    if not frozen:
+        return adamw
+    labels = {k: jax.tree.map(lambda _: "frozen" if k in frozen else "train", v)
+              for k, v in params.items()}
+    return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
+
+
+def init_train_state(params, tx: optax.GradientTransformation, rng: jax.Array) -> TrainState:
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
+                      rng=rng)
+
+
+def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
+                    ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+    """Returns ``step(state, batch) -> (state, metrics)``, not yet jitted (callers choose the
+    shardings); metrics are float32 scalars."""
+    schedule = learning_rate(config.optim)
+    warmup = int(config.optim.anchor_warmup_steps)
+
+    def step(state: TrainState, batch: dict):
+        rng = jax.random.fold_in(state.rng, state.step)
+        action_weight = jnp.where(state.step < warmup, 0.0, 1.0)
+        grad_fn = jax.value_and_grad(
+            lambda p: compute_loss(model, p, batch, rng, action_weight, train=True), has_aux=True)
+        (loss, metrics), grads = grad_fn(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = dict(metrics, grad_norm=optax.tree.norm(grads), lr=schedule(state.step),
+                       anchor_stage=1.0 - action_weight)
+        metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+        return new, metrics
+
+    return step

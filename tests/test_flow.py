@@ -1,0 +1,58 @@
+"""The flow transformer's shapes and the Euler sampler against closed-form fields."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from posa_jax.models.flow import FlowTransformer, euler_sample, timestep_embedding
+
+
+def test_euler_integrates_constant_field_exactly():
+    z0 = jnp.arange(12.0).reshape(2, 3, 2)
+    c = jnp.full_like(z0, 0.37)
+    x1 = euler_sample(lambda x, tau: c, z0, 10)
+    np.testing.assert_allclose(x1, z0 + 0.37, rtol=0, atol=1e-5)
+
+
+def test_euler_reaches_target_of_straight_line_field():
+    """v(x, tau) = (A - x) / (1 - tau) is the rectified-flow field of a straight path to A;
+    Euler steps stay on the line, so 10 steps land on A exactly (up to float error)."""
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.normal(size=(4, 30, 17)), jnp.float32)
+    z0 = jnp.asarray(rng.normal(size=(4, 30, 17)), jnp.float32)
+    field = lambda x, tau: (a - x) / (1.0 - tau)[:, None, None]
+    np.testing.assert_allclose(euler_sample(field, z0, 10), a, atol=1e-5)
+    # and the midpoint after 5 of 10 steps is halfway
+    half = euler_sample(lambda x, tau: (a - z0), z0, 5)
+    np.testing.assert_allclose(half, a, atol=1e-5)
+
+
+def test_euler_linear_field_in_tau_matches_riemann_sum():
+    """v = tau: exact integral 1/2, left Riemann sum with N steps gives (N-1)/(2N)."""
+    z0 = jnp.zeros((1, 1))
+    x1 = euler_sample(lambda x, tau: jnp.broadcast_to(tau[:, None], x.shape), z0, 10)
+    np.testing.assert_allclose(x1, [[9 / 20]], atol=1e-6)
+
+
+def test_timestep_embedding_shape_and_range():
+    e = timestep_embedding(jnp.array([0.0, 0.5, 1.0]), 33)
+    assert e.shape == (3, 33)
+    assert float(jnp.abs(e).max()) <= 1.0
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_flow_transformer_shapes_and_cross_attention(causal):
+    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4,
+                            causal=causal)
+    x = jnp.zeros((2, 30, 17))
+    tau = jnp.array([0.1, 0.9])
+    obs = jnp.ones((2, 7, 12))
+    params = model.init(jax.random.key(0), x, tau, obs)
+    v, inter = model.apply(params, x, tau, obs, mutable=["intermediates"])
+    assert v.shape == (2, 30, 17) and v.dtype == jnp.float32
+    (w,) = inter["intermediates"]["block1"]["cross_attn_weights"]
+    assert w.shape == (2, 30, 8)  # memory = 7 obs tokens + 1 time token
+    np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-5)
+    with pytest.raises(ValueError, match="chunk"):
+        model.apply(params, jnp.zeros((2, 29, 17)), tau, obs)

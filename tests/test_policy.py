@@ -1,0 +1,188 @@
+"""PosAPolicy and the train step on the `tiny` config: compile once, overfit, ablations, errors."""
+
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from posa_jax import anchors
+from posa_jax.config import validate_config
+from posa_jax.models import policy as P
+from posa_jax.tokenizer import ByteTokenizer
+from posa_jax.training import init_train_state, make_optimizer, make_train_step
+from tests.synthetic import make_batch
+
+CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
+
+
+def load_config(name):
+    spec = importlib.util.spec_from_file_location(name, CONFIGS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
+
+
+def build(config):
+    tok = ByteTokenizer(config.model.text.context_length)
+    model = P.build_policy(config, tok(config.model.end_query)[0])
+    params = P.init_params(model, jax.random.key(config.seed))
+    return model, params
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    config = load_config("tiny")
+    validate_config(config)
+    model, params = build(config)
+    batch = {k: jnp.asarray(v) for k, v in make_batch(8, config.model.image_size).items()}
+    return config, model, params, batch
+
+
+def grads_of(model, params, batch, action_weight=1.0):
+    fn = lambda p: P.compute_loss(model, p, batch, jax.random.key(1), action_weight)[0]
+    return jax.grad(fn)(params)
+
+
+def tree_abs_max(tree):
+    return max(float(jnp.abs(x).max()) for x in jax.tree.leaves(tree))
+
+
+def test_overfit_compiles_once_and_anchor_peaks_on_target(tiny):
+    config, model, params, batch = tiny
+    tx = make_optimizer(config.optim, params)
+    step = jax.jit(make_train_step(model, config, tx))
+    state = init_train_state(params, tx, jax.random.key(0))
+    losses = []
+    for _ in range(200):
+        state, metrics = step(state, batch)
+        losses.append(float(metrics["loss"]))
+    assert step._cache_size() == 1, "the train step recompiled"
+    assert np.isfinite(losses).all()
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last <= 0.5 * first, (first, last)
+
+    enc = model.apply({"params": state.params}, batch["images"], batch["tokens"],
+                      method=P.PosAPolicy.encode)
+    gh, gw = model.clip_grid
+    pred = np.asarray(enc["anchor_logits"][:, 0]).reshape(8, 2, gh, gw)
+    uv, _, ok = anchors.project_points(batch["task_point"][:, None], batch["cam_K"],
+                                       batch["cam_pose"], (32, 32))
+    patch = config.model.image_size / gh
+    for i in range(8):
+        for c in range(2):
+            assert bool(ok[i, c])
+            r, col = np.unravel_index(np.argmax(pred[i, c]), (gh, gw))
+            tr, tc = int(uv[i, c, 1] // patch), int(uv[i, c, 0] // patch)
+            assert max(abs(r - tr), abs(col - tc)) <= 1, (i, c, (r, col), (tr, tc))
+
+
+def test_warmup_stage_zeroes_action_gradients(tiny):
+    config, model, params, batch = tiny
+    g = grads_of(model, params, batch, action_weight=0.0)
+    assert tree_abs_max(g["flow"]) == 0.0
+    assert tree_abs_max(g["anchor_head"]) > 0.0
+
+
+def test_no_anchor_loss_removes_its_gradient(tiny):
+    config, _, params, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.loss.use_anchor_loss = False
+    model, _ = build(cfg)
+    g = grads_of(model, params, batch, action_weight=0.0)
+    assert tree_abs_max(g) == 0.0  # nothing but the anchor loss was left
+    cfg.model.refine = "none"      # the uniform-perception baseline
+    model, _ = build(cfg)
+    g = grads_of(model, params, batch)
+    assert tree_abs_max(g["anchor_head"]) == 0.0 and tree_abs_max(g["flow"]) > 0.0
+
+
+def test_no_contrastive_leaves_temperature_untouched(tiny):
+    config, model, params, batch = tiny
+    assert float(jnp.abs(grads_of(model, params, batch)["log_tau"])) > 0.0
+    cfg = config.copy_and_resolve_references()
+    cfg.loss.use_contrastive = False
+    model, _ = build(cfg)
+    assert float(jnp.abs(grads_of(model, params, batch)["log_tau"])) == 0.0
+
+
+def test_no_end_branch_has_one_query(tiny):
+    config, _, _, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.loss.use_end_branch = False
+    model, params = build(cfg)
+    assert params["anchor_head"]["scale"].shape == (1,)
+    loss, metrics = P.compute_loss(model, params, batch, jax.random.key(0))
+    assert np.isfinite(float(loss))
+
+
+def test_freeze_keeps_module_fixed(tiny):
+    config, model, params, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.optim.freeze = "dino,text"
+    tx = make_optimizer(cfg.optim, params)
+    state = init_train_state(params, tx, jax.random.key(0))
+    step = jax.jit(make_train_step(model, cfg, tx))
+    new, _ = step(step(state, batch)[0], batch)  # two steps: the warm-up lr is 0 at step 0
+    same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), params["dino"], new.params["dino"])
+    assert all(jax.tree.leaves(same))
+    assert tree_abs_max(jax.tree.map(jnp.subtract, params["flow"], new.params["flow"])) > 0
+    cfg.optim.freeze = "dinov2"
+    with pytest.raises(ValueError, match="dinov2"):
+        make_optimizer(cfg.optim, params)
+
+
+def test_bf16_compute_and_sampling(tiny):
+    config, _, params, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.train.compute_dtype = "bfloat16"
+    model, _ = build(cfg)
+    loss, _ = P.compute_loss(model, params, batch, jax.random.key(0))
+    assert np.isfinite(float(loss))
+    obs = {k: batch[k][:2] for k in P.OBS_KEYS}
+    acts = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))(params, obs,
+                                                                    jax.random.key(3))
+    assert acts.shape == (2, 30, 17) and bool(jnp.isfinite(acts).all())
+
+
+def test_bad_inputs_name_the_field(tiny):
+    config, model, params, batch = tiny
+    obs = {k: batch[k][:1] for k in P.OBS_KEYS}
+    bad = dict(obs, images=jnp.zeros((1, 2, 24, 32, 3), jnp.uint8))
+    with pytest.raises(ValueError, match="'images'.*expected \\[B, 2, 32, 32, 3\\]"):
+        P.sample_actions(model, params, bad, jax.random.key(0))
+    bad = dict(obs, images=obs["images"].astype(jnp.float32))
+    with pytest.raises(ValueError, match="'images' must be uint8"):
+        P.sample_actions(model, params, bad, jax.random.key(0))
+    bad = dict(obs, state=jnp.zeros((1, 16)))
+    with pytest.raises(ValueError, match="'state'.*expected \\[B, 17\\]"):
+        P.sample_actions(model, params, bad, jax.random.key(0))
+    with pytest.raises(ValueError, match="context_length"):
+        ByteTokenizer(config.model.text.context_length)("pick up " * 20)
+    cfg = config.copy_and_resolve_references()
+    cfg.train.batchsize = 4
+    with pytest.raises(ValueError, match="unknown config key 'train.batchsize'.*batch_size"):
+        validate_config(cfg)
+    cfg = config.copy_and_resolve_references()
+    cfg.model.refine = "both"
+    with pytest.raises(ValueError, match="refine"):
+        validate_config(cfg)
+
+
+def test_paper_config_policy_call_cpu():
+    """The paper configuration (CLIP-B/16 + DINOv2-B/14 at 224 px) builds and runs at batch 1
+    with random weights; shapes only."""
+    config = load_config("paper")
+    validate_config(config)
+    model = P.build_policy(config, [49406, 15, 49407])
+    params = jax.jit(lambda r: P.init_params(model, r))(jax.random.key(0))
+    n = sum(x.size for x in jax.tree.leaves(params))
+    assert 200e6 < n < 280e6, n  # CLIP-B/16 (150M) + DINOv2-B (86M) + heads
+    obs = dict(images=jnp.zeros((1, 2, 224, 224, 3), jnp.uint8),
+               tokens=jnp.zeros((1, 77), jnp.int32).at[0, :3].set(jnp.array([49406, 320, 49407])),
+               state=jnp.zeros((1, 17)))
+    acts = jax.jit(lambda p, o: P.sample_actions(model, p, o, jax.random.key(1)))(params, obs)
+    assert acts.shape == (1, 30, 17) and bool(jnp.isfinite(acts).all())
+    assert model.clip_grid == (14, 14) and model.visual_grid == (16, 16)
