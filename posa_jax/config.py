@@ -10,6 +10,7 @@ Sections:
   loss    anchor-loss and flow-loss constants and the ablation switches
   optim   AdamW, schedule, clipping, anchor-only warm-up, per-module freezing
   train   batch size, steps, precision, logging and checkpoint cadence
+  data    where the RLDS dataset is and how it is read
   pretrained  local Hugging Face folders for CLIP and DINOv2 weights
 Other sections (``sim``, ``data``, ``eval``) belong to the world and the pipeline; their
 schemas live with their modules and are merged in by the config files that use them.
@@ -108,6 +109,12 @@ def base_config() -> ml_collections.ConfigDict:
     o.anchor_warmup_steps = 20_000  # anchor-loss-only stage before joint training
     o.freeze = ""                  # comma-separated top-level modules: "dino,clip_vision,text"
 
+    c.data = ml_collections.ConfigDict()
+    c.data.dir = "data_dir"        # TFDS data dir written by `python -m posa_jax.data.generate`
+    c.data.name = "posa_sim_grasp"
+    c.data.block_episodes = 16     # shuffle block (episodes decoded together)
+    c.data.prefetch = 2            # batches built ahead by a host thread
+
     c.train = ml_collections.ConfigDict()
     t = c.train
     t.batch_size = 16
@@ -119,6 +126,8 @@ def base_config() -> ml_collections.ConfigDict:
     t.val_every = 1000
     t.val_batches = 4
     t.wandb = False
+    t.wandb_project = "posa-jax"
+    t.distributed = False          # multi-host: jax.distributed.initialize() first
     return c
 
 

@@ -73,3 +73,44 @@ def make_batch(n: int, size: int = 32, chunk: int = 30, seed: int = 0,
         task_valid=np.ones((n,), bool),
         cam_K=np.broadcast_to(k, (n, 2, 3, 3)).astype(np.float32).copy(),
         cam_pose=np.broadcast_to(np.stack(poses), (n, 2, 4, 4)).astype(np.float32).copy())
+
+
+def make_episodes(n: int, length: int = 40, size: int = 32, seed: int = 0) -> list[dict]:
+    """RLDS-shaped episodes (the ``posa_jax.data.generate`` format): the end effector moves to
+    a target, closes the gripper there, and lifts; the images show both points."""
+    rng = np.random.default_rng(seed)
+    k = intrinsics(size)
+    poses = np.stack([look_at((0.0, -0.55, 0.75), (0.0, 0.0, 0.0)),
+                      look_at((0.05, -0.3, 0.9), (0.0, 0.05, 0.0))]).astype(np.float32)
+    episodes = []
+    for e in range(n):
+        target = np.array([*rng.uniform(-0.15, 0.15, 2), 0.02])
+        start = np.array([*rng.uniform(-0.15, 0.15, 2), 0.25])
+        close_at = length // 2
+        s = np.clip(np.arange(length) / close_at, 0, 1)[:, None]
+        ee = start + s * (target - start)
+        ee[close_at:, 2] += np.linspace(0, 0.1, length - close_at)
+        closed = np.arange(length) >= close_at
+        images = np.full((length, 2, size, size, 3), 90, np.uint8)
+        for t in range(length):
+            for c in range(2):
+                if not closed[t]:
+                    _disc(images[t, c], project(target, k, poses[c]), size / 10, (230, 40, 40))
+                _disc(images[t, c], project(ee[t], k, poses[c]), size / 14, (40, 60, 230))
+        state = np.concatenate([rng.normal(size=(length, 8)), ee, np.zeros((length, 6))], 1)
+        action = np.concatenate([ee, np.zeros((length, 6)), rng.normal(size=(length, 7)),
+                                 closed[:, None]], 1)
+        episodes.append({
+            "head_image": images[:, 0], "wrist_image": images[:, 1],
+            "state": state.astype(np.float32), "ee_pos": ee.astype(np.float32),
+            "gripper_closed": closed, "cam_K": np.broadcast_to(k, (length, 2, 3, 3)).astype(
+                np.float32), "cam_pose": np.broadcast_to(poses, (length, 2, 4, 4)).copy(),
+            "action": action.astype(np.float32), "reward": (np.arange(length) == length - 1
+                                                            ).astype(np.float32),
+            "is_first": np.arange(length) == 0, "is_last": np.arange(length) == length - 1,
+            "is_terminal": np.arange(length) == length - 1,
+            "language_instruction": INSTRUCTIONS[e % 2],
+            "episode_metadata": {"object": INSTRUCTIONS[e % 2].split()[-1], "condition": "basic",
+                                 "seed": e, "grid_cell": e % 25},
+        })
+    return episodes

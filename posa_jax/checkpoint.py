@@ -1,0 +1,154 @@
+"""Checkpoints with orbax: the run's state, its data position, its config and its statistics.
+
+Layout of a workdir::
+
+    config.json              the resolved run config (written once; a resume must match it)
+    norm_stats.json          the dataset's normalisation statistics (copied at start)
+    checkpoints/<step>/      last ``keep`` train states: params, optimizer, step, rng, and the
+                             data iterator position (``data``) and scalars (``meta``)
+    best/<step>/             params of the best validation loss so far
+    export/                  params-only export for inference (+ config.json, norm_stats.json)
+
+Orbax writes each step into a temporary folder and renames it when complete, so a save that
+crashed half-way is never listed and never restored: the previous complete step is.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from typing import Any
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+
+# Config sections that define the parameter tree and the data layout: a checkpoint can only be
+# resumed or loaded by a config that agrees on them.
+ARCH_SECTIONS = ("model",)
+
+
+def _write_json(path: str, obj: Any) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def read_json(path: str) -> Any:
+    with open(path) as f:
+        return json.load(f)
+
+
+def config_to_dict(config: ml_collections.ConfigDict) -> dict:
+    return json.loads(config.to_json_best_effort())
+
+
+def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
+    """ValueError listing the model keys that differ between a saved config and ``config``."""
+    now = config_to_dict(config)
+    diffs = []
+
+    def walk(a, b, prefix):
+        for k in sorted(set(a) | set(b)):
+            x, y = a.get(k, "<missing>"), b.get(k, "<missing>")
+            if isinstance(x, dict) and isinstance(y, dict):
+                walk(x, y, f"{prefix}{k}.")
+            elif x != y:
+                diffs.append(f"{prefix}{k}: checkpoint {x!r} vs config {y!r}")
+
+    for section in ARCH_SECTIONS:
+        walk(saved.get(section, {}), now.get(section, {}), f"{section}.")
+    if diffs:
+        raise ValueError(f"the checkpoint in {where} was made with an incompatible config:\n  "
+                         + "\n  ".join(diffs) + "\nuse the config it was trained with, or a new "
+                         "--workdir")
+
+
+def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> None:
+    """Create the workdir; on an existing one, check its config; write config and stats."""
+    os.makedirs(workdir, exist_ok=True)
+    cfg_path = os.path.join(workdir, "config.json")
+    if os.path.exists(cfg_path):
+        check_same_architecture(read_json(cfg_path), config, workdir)
+    _write_json(cfg_path, config_to_dict(config))
+    _write_json(os.path.join(workdir, "norm_stats.json"), stats)
+
+
+class RunCheckpoints:
+    """The last ``keep`` full states plus the best params by validation loss."""
+
+    def __init__(self, workdir: str, keep: int = 3, async_save: bool = True):
+        self.workdir = os.path.abspath(workdir)
+        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                            enable_async_checkpointing=async_save)
+        self.manager = ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"),
+                                             options=opts, item_names=("state", "data", "meta"))
+        best = ocp.CheckpointManagerOptions(max_to_keep=1, create=True, best_fn=lambda m: m[
+            "val_loss"], best_mode="min", enable_async_checkpointing=False)
+        self.best = ocp.CheckpointManager(os.path.join(self.workdir, "best"), options=best,
+                                          item_names=("params",))
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state, data_position: dict, meta: dict) -> None:
+        self.manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_position),
+            meta=ocp.args.JsonSave(meta)))
+
+    def save_best(self, step: int, params, val_loss: float) -> None:
+        self.best.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(params)),
+                       metrics={"val_loss": float(val_loss)})
+
+    def restore(self, step: int, like_state):
+        """Restore the state at ``step`` onto the shardings and dtypes of ``like_state``."""
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like_state)
+        out = self.manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(),
+            meta=ocp.args.JsonRestore()))
+        return out["state"], out["data"], out["meta"]
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+        self.best.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.close()
+        self.best.close()
+
+
+def export_params(workdir: str, params) -> str:
+    """Params-only export beside copies of config.json and norm_stats.json."""
+    out = os.path.join(os.path.abspath(workdir), "export")
+    tmp = out + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save(os.path.join(tmp, "params"), params)
+    for name in ("config.json", "norm_stats.json"):
+        shutil.copy(os.path.join(workdir, name), os.path.join(tmp, name))
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(tmp, out)
+    return out
+
+
+def load_export(path: str, like_params=None):
+    """(config dict, params, stats) from an ``export`` folder or a workdir holding one. Without
+    ``like_params`` the tree is restored as saved (numpy on the host)."""
+    path = os.path.abspath(path)
+    if os.path.isdir(os.path.join(path, "export")):
+        path = os.path.join(path, "export")
+    if not os.path.isdir(os.path.join(path, "params")):
+        raise FileNotFoundError(f"{path} holds no exported params (expected {path}/params); pass "
+                                "a workdir trained by `python -m posa_jax.train` or its export/")
+    config = read_json(os.path.join(path, "config.json"))
+    stats = read_json(os.path.join(path, "norm_stats.json"))
+    with ocp.StandardCheckpointer() as ckpt:
+        if like_params is None:
+            params = ckpt.restore(os.path.join(path, "params"))
+        else:
+            abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like_params)
+            params = ckpt.restore(os.path.join(path, "params"), abstract)
+    return config, params, stats

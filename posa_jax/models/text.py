@@ -1,0 +1,72 @@
+"""CLIP text transformer: token + position embeddings, causal pre-norm blocks, EOT pooling.
+
+Matches transformers' ``CLIPTextModel`` + ``text_projection`` (without attention_mask: the
+causal mask alone; padding sits after the end-of-text token, so it never reaches the tokens
+that are read). Pooling reads the hidden state at the FIRST position where
+``token_ids == eos_token_id``; a row without that id pools position 0 (as transformers does).
+transformers' legacy rule (config eos_token_id == 2: pool at argmax of the ids) equals this
+rule with eos_token_id = the largest id, which is what ``posa_jax.weights.load_clip`` sets.
+``embed`` is the projected pooled state, not L2-normalised (CLIPModel's forward normalises
+before its logits; do that where the similarity is computed).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from posa_jax.models.vit import Block
+
+
+class TextEncoder(nn.Module):
+    """``__call__(token_ids int32 [B, L])``, L <= context_length, returns a dict:
+      'tokens' [B, L, width]     final layernorm applied;
+      'pooled' [B, width]        tokens at the first eos_token_id of each row;
+      'embed'  [B, embed_dim]    text projection (no bias) of 'pooled'; only if embed_dim > 0.
+    Arrays come out in ``dtype`` (compute dtype; parameters are float32).
+    """
+
+    vocab_size: int
+    context_length: int
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    embed_dim: int
+    eos_token_id: int
+    layer_norm_eps: float = 1e-5
+    mlp_act: str = "quick_gelu"
+    attention_impl: str | None = None
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, token_ids: jax.Array) -> dict[str, jax.Array]:
+        shape = tuple(token_ids.shape)
+        if len(shape) != 2 or shape[1] > self.context_length:
+            raise ValueError(f"token_ids must be [B, L] with L <= context_length "
+                             f"{self.context_length}; got token_ids.shape={shape}")
+        if not jnp.issubdtype(token_ids.dtype, jnp.integer):
+            raise ValueError(f"token_ids must be integer, got dtype {token_ids.dtype}")
+        dtype = jnp.dtype(self.dtype)
+        length = shape[1]
+        init = nn.initializers.normal(0.02)
+
+        x = nn.Embed(self.vocab_size, self.width, embedding_init=init, dtype=dtype,
+                     name="token_embedding")(token_ids)
+        pos = self.param("pos_embedding", init, (self.context_length, self.width), jnp.float32)
+        x = x + pos[:length].astype(dtype)[None]
+        for i in range(self.depth):
+            x = Block(self.num_heads, self.mlp_dim, self.mlp_act, self.layer_norm_eps, None,
+                      True, self.attention_impl, dtype, name=f"block_{i}")(x)
+        x = nn.LayerNorm(self.layer_norm_eps, dtype=dtype, name="final_norm")(x)
+
+        first_eos = jnp.argmax(token_ids == self.eos_token_id, axis=-1)  # [B]
+        pooled = jnp.take_along_axis(x, first_eos[:, None, None], axis=1)[:, 0]
+        out = {"tokens": x, "pooled": pooled}
+        if self.embed_dim:
+            out["embed"] = nn.Dense(self.embed_dim, use_bias=False, dtype=dtype,
+                                    name="proj")(pooled)
+        return out

@@ -1,0 +1,242 @@
+"""Train a PosA policy on an RLDS dataset.
+
+    python -m posa_jax.train --config configs/sim_grasp.py --workdir runs/grasp \
+        [--config.train.batch_size=64 ...]
+
+One jit-compiled train step, data-parallel over every local device (a ``Mesh`` with one
+``data`` axis: batches are split across it, parameters replicated; the same code runs on 1 or N
+devices, and on several hosts with ``--config.train.distributed=True``). A workdir that already
+holds checkpoints is resumed from its newest complete one (state, rng and data position), so a
+run killed at any moment and restarted with the same command ends bit-identical to an
+uninterrupted one. Scalars go to TensorBoard event files in ``<workdir>/tb`` (and W&B when
+``config.train.wandb``); a progress bar shows the step rate and ETA.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from posa_jax import checkpoint as ckpt_lib
+from posa_jax.config import validate_config
+from posa_jax.data import rlds
+from posa_jax.data.windows import WindowLoader
+from posa_jax.models import policy as policy_lib
+from posa_jax.tokenizer import make_tokenizer
+from posa_jax.training import TrainState, init_train_state, make_optimizer, make_train_step
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def data_mesh() -> Mesh:
+    return Mesh(np.asarray(jax.devices()), ("data",))
+
+
+def shard_batch(batch: dict, sharding: NamedSharding) -> dict:
+    """Host-local numpy batch -> global jax arrays split over the ``data`` axis."""
+    if jax.process_count() == 1:
+        return jax.device_put(batch, sharding)
+    return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+
+
+def build_model_and_params(config, tokenizer):
+    """The policy, its random (or pretrained, see ``posa_jax.weights``) params."""
+    model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
+    params = jax.jit(lambda r: policy_lib.init_params(model, r))(jax.random.key(config.seed))
+    if config.pretrained.clip or config.pretrained.dino:
+        from posa_jax.weights import load_pretrained_into
+        params = load_pretrained_into(params, config)
+    return model, params
+
+
+def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int):
+    ds = rlds.load_dataset(config.data.dir, config.data.name, split)
+    m = config.model
+    rlds.check_compatible(ds, m.image_size, m.action_dim, m.num_cameras, m.state_dim)
+    loader = WindowLoader(ds, tokenizer, ds.stats, per_host_batch, chunk=m.chunk,
+                          seed=config.seed, shuffle=shuffle,
+                          block_episodes=config.data.block_episodes,
+                          prefetch=config.data.prefetch)
+    return ds, loader
+
+
+class Scalars:
+    """TensorBoard (and optionally W&B) scalar logging from the main process."""
+
+    def __init__(self, workdir: str, config):
+        self.tb = self.wandb = None
+        if jax.process_index() != 0:
+            return
+        from tensorboardX import SummaryWriter
+        self.tb = SummaryWriter(os.path.join(workdir, "tb"))
+        if config.train.wandb:
+            import wandb
+            self.wandb = wandb.init(project=config.train.wandb_project,
+                                    config=ckpt_lib.config_to_dict(config), dir=workdir)
+
+    def write(self, step: int, scalars: dict) -> None:
+        if self.tb is None:
+            return
+        for k, v in scalars.items():
+            self.tb.add_scalar(k, v, step)
+        self.tb.flush()
+        if self.wandb is not None:
+            self.wandb.log(scalars, step=step)
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> float:
+    """Mean validation loss over the first ``num_batches`` batches (fixed order and rng)."""
+    loader.load_state_dict({"epoch": 0, "index": 0})
+    vals = []
+    for i, batch in zip(range(num_batches), iter(loader)):
+        vals.append(float(eval_fn(state.params, shard_batch(batch, sharding), i)))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def train(config, workdir: str, progress: bool = True) -> dict:
+    """Runs (or resumes) training to ``config.train.num_steps``; returns a summary dict."""
+    validate_config(config)
+    if config.train.distributed:
+        jax.distributed.initialize()
+    mesh = data_mesh()
+    n_dev = mesh.devices.size
+    gbs = config.train.batch_size
+    if gbs % n_dev:
+        raise ValueError(f"config.train.batch_size={gbs} is not divisible by the {n_dev} devices "
+                         f"of the data mesh; use a multiple of {n_dev}")
+    per_host = gbs // jax.process_count()
+    tokenizer = make_tokenizer(config)
+    train_ds, loader = open_data(config, tokenizer, "train", True, per_host)
+    stats = train_ds.stats
+    val_loader = None
+    try:
+        _, val_loader = open_data(config, tokenizer, "val", False, per_host)
+    except ValueError as err:  # no val split, or too few windows for one batch
+        print(f"[train] no validation: {err}", file=sys.stderr)
+    ckpt_lib.prepare_workdir(workdir, config, stats)
+
+    model, params = build_model_and_params(config, tokenizer)
+    tx = make_optimizer(config.optim, params)
+    repl = NamedSharding(mesh, PartitionSpec())
+    data_sh = NamedSharding(mesh, PartitionSpec("data"))
+    state = jax.device_put(init_train_state(params, tx, jax.random.PRNGKey(config.seed)), repl)
+    step_fn = jax.jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
+                      out_shardings=(repl, repl), donate_argnums=0)
+
+    def _val(params, batch, i):
+        loss, _ = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
+        return loss
+
+    eval_fn = jax.jit(_val, static_argnums=2)
+
+    ckpts = ckpt_lib.RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
+    start = ckpts.latest_step() or 0
+    if start:
+        state, data_pos, meta = ckpts.restore(start, state)
+        loader.load_state_dict(data_pos)
+        print(f"[train] resumed {workdir} at step {start}", file=sys.stderr)
+    total = config.train.num_steps
+    scalars = Scalars(workdir, config)
+    it = iter(loader)
+    bar = None
+    if progress and jax.process_index() == 0:
+        from tqdm import tqdm
+        bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    last_good = start if start else None
+    t0, seen, history = time.time(), 0, []
+    pending = None  # metrics of the previous step, read one step late to keep the device busy
+    try:
+        for step in range(start, total):
+            batch = shard_batch(next(it), data_sh)
+            position = loader.state_dict()
+            state, metrics = step_fn(state, batch)
+            if pending is not None:
+                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
+            pending = (step, metrics)
+            seen += 1
+            done = step + 1
+            if done % config.train.checkpoint_every == 0 or done == total:
+                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
+                pending = None
+                ckpts.save(done, state, position, {"step": done, "time": time.time()})
+                last_good = done
+                if val_loader is not None and (done % config.train.val_every == 0
+                                               or done == total):
+                    vl = evaluate_loss(eval_fn, state, val_loader, data_sh,
+                                       config.train.val_batches)
+                    scalars.write(done, {"val/loss": vl})
+                    history.append({"step": done, "val_loss": vl})
+                    if math.isfinite(vl):
+                        ckpts.save_best(done, state.params, vl)
+        if pending is not None:
+            _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
+    finally:
+        ckpts.wait()
+        ckpts.close()
+        scalars.close()
+        if bar is not None:
+            bar.close()
+    export = ckpt_lib.export_params(workdir, jax.device_get(state.params)) \
+        if jax.process_index() == 0 else None
+    summary = dict(workdir=os.path.abspath(workdir), steps=total, resumed_from=start,
+                   export=export, devices=n_dev, seconds=time.time() - t0,
+                   last=history[-1] if history else None)
+    with open(os.path.join(workdir, "train_history.json"), "w") as f:
+        json.dump(history, f)
+    return summary
+
+
+def _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good):
+    step, metrics = pending
+    loss = float(metrics["loss"])
+    if not math.isfinite(loss):
+        where = f"step {last_good}" if last_good else "none saved yet"
+        raise NonFiniteLoss(f"loss is {loss} at step {step}; stopping. Last good checkpoint: "
+                            f"{where}. Lower config.optim.lr or check the data.")
+    if bar is not None:
+        bar.update(1)
+    if (step + 1) % config.train.log_every == 0:
+        m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        rate = seen * gbs / max(time.time() - t0, 1e-9)
+        m["samples_per_s"] = rate
+        scalars.write(step + 1, {f"train/{k}": v for k, v in m.items()})
+        history.append(dict(step=step + 1, **m))
+        if bar is not None:
+            bar.set_postfix(loss=f"{m['loss']:.4f}", action=f"{m['action']:.4f}",
+                            anchor=f"{m['anchor']:.4f}")
+
+
+def main(argv=None):
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file("config", None, "config file (configs/<name>.py)",
+                                    lock_config=True)
+    flags.DEFINE_string("workdir", None, "run directory (resumed when it holds checkpoints)")
+    flags.mark_flags_as_required(["config", "workdir"])
+
+    def _main(_):
+        summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
+        print(json.dumps(summary, indent=2))
+
+    app.run(_main, argv=argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,135 @@
+"""ViT (CLIP / DINOv2 styles) and CLIP TextEncoder: shapes, input checks, masks, bf16."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from posa_jax.models import vit as vit_lib
+from posa_jax.models.text import TextEncoder
+from posa_jax.models.vit import ViT
+
+KEY = jax.random.PRNGKey(0)
+
+
+def tiny_vit(style, **kw):
+    base = dict(style=style, image_size=32, patch_size=8, width=16, depth=2, num_heads=2,
+                mlp_dim=24)
+    return ViT(**{**base, **kw})
+
+
+def tiny_text(**kw):
+    base = dict(vocab_size=50, context_length=12, width=16, depth=2, num_heads=2, mlp_dim=24,
+                embed_dim=8, eos_token_id=49)
+    return TextEncoder(**{**base, **kw})
+
+
+def images(b, h, w, seed=0):
+    return jax.random.normal(jax.random.PRNGKey(seed), (b, h, w, 3), jnp.float32)
+
+
+@pytest.mark.parametrize("style,embed_dim", [("clip", 12), ("dinov2", 0)])
+def test_vit_shapes(style, embed_dim):
+    model = tiny_vit(style, embed_dim=embed_dim)
+    params = model.init(KEY, images(1, 32, 32))
+    out = model.apply(params, images(3, 40, 24))  # other grid: positions are resized
+    assert out["grid"] == (5, 3)
+    assert out["patch_tokens"].shape == (3, 15, 16)
+    assert out["cls"].shape == (3, 16)
+    assert ("embed" in out) == bool(embed_dim)
+    if embed_dim:
+        assert out["embed"].shape == (3, embed_dim)
+    p = params["params"]
+    assert p["pos_embedding"].shape == (1 + 16, 16)
+    assert ("bias" in p["patch_embed"]) == (style == "dinov2")
+    assert ("pre_norm" in p) == (style == "clip")
+    assert ("ls1" in p["block_0"]) == (style == "dinov2")
+
+
+@pytest.mark.parametrize("shape", [(2, 30, 32, 3), (2, 32, 32, 4), (32, 32, 3)])
+def test_vit_rejects_bad_images(shape):
+    model = tiny_vit("clip")
+    with pytest.raises(ValueError, match=r"images.*patch_size 8.*" + str(shape[-2])):
+        model.init(KEY, jnp.zeros(shape, jnp.float32))
+
+
+def test_text_shapes_and_pooling():
+    model = tiny_text()
+    ids = np.array([[48, 5, 6, 49, 49, 49], [48, 7, 49, 3, 49, 0]], np.int32)
+    params = model.init(KEY, jnp.zeros((1, 12), jnp.int32))
+    out = model.apply(params, jnp.asarray(ids))
+    assert out["tokens"].shape == (2, 6, 16)
+    assert out["embed"].shape == (2, 8)
+    # pooled = tokens at the FIRST eos of each row
+    np.testing.assert_array_equal(out["pooled"][0], out["tokens"][0, 3])
+    np.testing.assert_array_equal(out["pooled"][1], out["tokens"][1, 2])
+
+
+def test_text_is_causal():
+    model = tiny_text()
+    a = jnp.asarray([[48, 5, 6, 49, 1, 2]], jnp.int32)
+    b = a.at[0, 4:].set(jnp.asarray([30, 31], jnp.int32))
+    params = model.init(KEY, a)
+    ta, tb = model.apply(params, a)["tokens"], model.apply(params, b)["tokens"]
+    np.testing.assert_allclose(ta[:, :4], tb[:, :4], atol=1e-6)
+    assert float(jnp.abs(ta[:, 4:] - tb[:, 4:]).max()) > 1e-3
+
+
+def test_text_rejects_too_long():
+    model = tiny_text()
+    with pytest.raises(ValueError, match=r"token_ids.*context_length 12"):
+        model.init(KEY, jnp.zeros((1, 13), jnp.int32))
+
+
+@pytest.mark.parametrize("style", ["clip", "dinov2"])
+def test_vit_bf16_close_to_fp32(style):
+    model = tiny_vit(style, embed_dim=8)
+    x = images(2, 32, 32, seed=1)
+    params = model.init(KEY, x)
+    ref = model.apply(params, x)
+    out = tiny_vit(style, embed_dim=8, dtype="bfloat16").apply(params, x)
+    for key in ("patch_tokens", "cls", "embed"):
+        assert out[key].dtype == jnp.bfloat16
+        assert bool(jnp.isfinite(out[key].astype(jnp.float32)).all())
+        err = float(jnp.abs(out[key].astype(jnp.float32) - ref[key]).max())
+        assert err < 0.1 * float(jnp.abs(ref[key]).max()) + 0.05, (key, err)
+
+
+def test_text_bf16_close_to_fp32():
+    ids = jnp.asarray([[48, 5, 6, 49, 49, 49]], jnp.int32)
+    params = tiny_text().init(KEY, ids)
+    ref = tiny_text().apply(params, ids)
+    out = tiny_text(dtype=jnp.bfloat16).apply(params, ids)
+    for key in ("tokens", "pooled", "embed"):
+        assert out[key].dtype == jnp.bfloat16
+        assert bool(jnp.isfinite(out[key].astype(jnp.float32)).all())
+        err = float(jnp.abs(out[key].astype(jnp.float32) - ref[key]).max())
+        assert err < 0.1 * float(jnp.abs(ref[key]).max()) + 0.05, (key, err)
+
+
+def test_attention_impl_xla_matches_default():
+    x = images(1, 32, 32)
+    params = tiny_vit("dinov2").init(KEY, x)
+    a = tiny_vit("dinov2").apply(params, x)["patch_tokens"]
+    b = tiny_vit("dinov2", attention_impl="xla").apply(params, x)["patch_tokens"]
+    np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_normalize_images():
+    px = np.array([[[[0, 255, 128]]]], np.uint8)  # [1, 1, 1, 3]
+    out = vit_lib.normalize_images(px, vit_lib.CLIP_MEAN, vit_lib.CLIP_STD)
+    assert out.dtype == jnp.float32 and out.shape == (1, 1, 1, 3)
+    mean, std = np.array(vit_lib.CLIP_MEAN), np.array(vit_lib.CLIP_STD)
+    want = (np.array([0, 255, 128]) / 255.0 - mean) / std
+    np.testing.assert_allclose(out[0, 0, 0], want, rtol=1e-6)
+
+
+def test_bicubic_resize_properties():
+    for n_in, n_out in [(4, 6), (6, 4), (14, 16), (37, 16)]:
+        m = vit_lib.bicubic_matrix(n_in, n_out)
+        assert m.shape == (n_out, n_in)
+        np.testing.assert_allclose(m.sum(axis=1), 1.0, atol=1e-12)  # constants are kept
+    np.testing.assert_allclose(vit_lib.bicubic_matrix(5, 5), np.eye(5), atol=1e-12)
+    pos = jax.random.normal(KEY, (16, 3))
+    assert vit_lib.resize_pos_embedding(pos, (4, 4), (4, 4)) is pos
+    assert vit_lib.resize_pos_embedding(pos, (4, 4), (6, 5)).shape == (30, 3)
