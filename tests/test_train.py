@@ -113,8 +113,7 @@ def test_bad_inputs(tmp_path, data_dir):
     # a workdir trained with another architecture is refused before anything is written
     cfg = load_config("tiny")
     cfg.data.dir = data_dir
-    cfg.train.num_steps = 2
-    train(cfg, str(tmp_path / "w2"), progress=False)
+    ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     cfg.model.flow.depth = 3
     before = (tmp_path / "w2" / "config.json").read_text()
     with pytest.raises(ValueError, match="model.flow.depth: checkpoint 2 vs config 3"):

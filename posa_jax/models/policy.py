@@ -293,18 +293,20 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
 
 
 def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
-                   num_steps: int | None = None) -> jnp.ndarray:
+                   num_steps: int | None = None, return_encoding: bool = False):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
-    (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``)."""
+    (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``).
+    With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
     validate_inputs(model.config, obs, OBS_KEYS)
     m = model.config.model
     steps = num_steps or model.config.loss.flow_steps
     variables = {"params": params}
-    obs_tokens, _ = model.apply(variables, obs["images"], obs["tokens"], obs["state"],
-                                method=PosAPolicy.observation_tokens)
+    obs_tokens, enc = model.apply(variables, obs["images"], obs["tokens"], obs["state"],
+                                  method=PosAPolicy.observation_tokens)
     z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, m.action_dim), jnp.float32)
 
     def velocity(x, tau):
         return model.apply(variables, x, tau, obs_tokens, method=PosAPolicy.velocity)
 
-    return euler_sample(velocity, z0, steps)
+    actions = euler_sample(velocity, z0, steps)
+    return (actions, enc) if return_encoding else actions

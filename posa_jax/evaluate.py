@@ -1,0 +1,334 @@
+"""Batched closed-loop evaluation in MJX across the paper's conditions.
+
+    python -m posa_jax.evaluate --config configs/sim_grasp.py --checkpoint runs/grasp \
+        [--checkpoint runs/baseline] [--conditions basic,unseen_lighting] [--trials 100] \
+        [--output runs/eval]
+
+``--checkpoint expert`` and ``--checkpoint random`` evaluate the scripted expert and a random
+policy through the same path. For every (policy, condition) cell: ``trials`` episodes per target
+object with seeds from the held-out evaluation range (``posa_jax.sim.scene.EVAL_SEEDS``, never
+used by demo generation), one compiled rollout (``lax.scan`` over control steps, ``vmap`` over
+envs; the policy replans every ``config.eval.replan_every`` steps), and the metrics: success
+with a 95% Wilson interval, steps to success, end-effector path length, action reversals
+(sign changes of the end-effector velocity per axis, 2 mm/step dead band), the distance from
+the end effector to the target's grasp point over time, inference ms per action.
+Checkpoints with the same architecture share one compiled rollout.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from posa_jax import checkpoint as ckpt_lib
+from posa_jax import policies
+from posa_jax.models import policy as policy_lib
+from posa_jax.sim import objects, scene as scene_lib
+from posa_jax.sim.env import ACTION_DIM, STATE_DIM, GraspEnv
+from posa_jax.sim.expert import Expert
+from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
+
+REVERSAL_DEADBAND = 0.002  # m per control step
+
+
+def eval_defaults() -> ml_collections.ConfigDict:
+    return ml_collections.ConfigDict(dict(
+        conditions=",".join(scene_lib.CONDITIONS), trials=100, replan_every=10, videos=2,
+        output="", max_batch=1024))
+
+
+def parse_conditions(text: str) -> list[str]:
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in scene_lib.CONDITIONS]
+    if bad or not names:
+        raise ValueError(f"unknown condition(s) {bad}; valid: {', '.join(scene_lib.CONDITIONS)}")
+    return names
+
+
+def eval_seeds(condition: str, n: int) -> np.ndarray:
+    """Held-out seeds, a separate block of 10^5 per condition."""
+    lo = scene_lib.EVAL_SEEDS[0] + scene_lib.CONDITIONS.index(condition) * 100_000
+    return scene_lib.check_seeds(lo + np.arange(n), "eval")
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion k / n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (float(max(0.0, mid - half)), float(min(1.0, mid + half)))
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def load_checkpoint(path: str):
+    """(config, export folder) of a workdir or its export/ folder; nothing is compiled."""
+    folder = os.path.join(path, "export") if os.path.isdir(os.path.join(path, "export")) else path
+    if not os.path.isfile(os.path.join(folder, "config.json")):
+        raise FileNotFoundError(f"{path} is not a trained run: no config.json in {folder}")
+    config = ml_collections.ConfigDict(ckpt_lib.read_json(os.path.join(folder, "config.json")))
+    return config, folder
+
+
+def check_env_compatible(config, env: GraspEnv, path: str) -> None:
+    """ValueError naming each mismatch between a checkpoint's model and the env (before any
+    compile)."""
+    m = config.model
+    want = dict(num_cameras=len(env.cfg.camera_names), image_size=env.height,
+                action_dim=ACTION_DIM, state_dim=STATE_DIM)
+    diffs = [f"model.{k}: checkpoint {m[k]} vs env {v}" for k, v in want.items() if m[k] != v]
+    if diffs:
+        raise ValueError(f"checkpoint {path} does not fit this env:\n  " + "\n  ".join(diffs)
+                         + "\nevaluate with the sim config it was trained for (--config)")
+
+
+def build_learned(config, folder: str, env: GraspEnv, replan_every: int):
+    tokenizer = make_tokenizer(config)
+    model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
+    like = jax.eval_shape(lambda r: policy_lib.init_params(model, r), jax.random.key(0))
+    _, params, stats = ckpt_lib.load_export(folder, like)
+    return policies.LearnedPolicy(env, model, stats, replan_every), params, tokenizer
+
+
+# ----------------------------------------------------------------------------- rollout
+def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False):
+    """fn(params, env_keys [B], scenes [B], tokens [B, L], rng) -> traj dict of [T, B, ...]:
+    ee [3], dist (to the grasp point), success, done, failed; with ``record_obs`` also the
+    images the policy saw and its info (anchor maps)."""
+    expert = Expert(env)
+
+    def rollout(params, env_keys, scenes, tokens, rng):
+        def one_step(carry, t):
+            st, ps, key = carry
+            key, k = jax.random.split(key)
+            ps, act, info = policy.act(params, ps, st, t, k)
+            nst = jax.vmap(env.step)(st, act)
+            ee = jax.vmap(lambda s: env.proprio(s.data)[1])(nst)
+            gp, _ = jax.vmap(expert.grasp_pose)(nst)
+            rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), success=nst.success,
+                       done=nst.done, failed=nst.failed)
+            if record_obs:
+                rec.update(images=policies.observe_batch(env, st)["images"], **info)
+            return (nst, ps, key), rec
+
+        st = jax.vmap(env.reset)(env_keys, scenes)
+        k0, rng = jax.random.split(rng)
+        ps = policy.init(params, k0, st, tokens)
+        _, traj = jax.lax.scan(one_step, (st, ps, rng), jnp.arange(num_steps, dtype=jnp.int32))
+        return traj
+
+    return rollout
+
+
+def episode_metrics(traj: dict) -> dict[str, np.ndarray]:
+    """Per-episode metrics from a host copy of ``traj`` ([T, B, ...])."""
+    success = np.asarray(traj["success"])          # [T, B] latched
+    done = np.asarray(traj["done"])
+    ee = np.asarray(traj["ee"])                    # [T, B, 3]
+    t_len = success.shape[0]
+    ok = success[-1]
+    first = np.where(ok, success.argmax(0) + 1, np.nan)
+    ended = np.where(done.any(0), done.argmax(0) + 1, t_len)
+    active = np.arange(t_len)[:, None] < ended[None]          # [T, B]
+    step = np.linalg.norm(np.diff(ee, axis=0), axis=-1)        # [T-1, B]
+    path = (step * active[1:]).sum(0)
+    vel = np.diff(ee, axis=0)
+    sign = np.where(np.abs(vel) > REVERSAL_DEADBAND, np.sign(vel), 0.0)
+    rev = np.zeros(ee.shape[1])
+    for b in range(ee.shape[1]):
+        n = int(ended[b]) - 1
+        for ax in range(3):
+            s = sign[:n, b, ax]
+            s = s[s != 0]
+            rev[b] += np.count_nonzero(s[1:] != s[:-1])
+    return dict(success=ok, steps_to_success=first, path_length=path, reversals=rev,
+                failed=np.asarray(traj["failed"])[-1], dist=np.asarray(traj["dist"]))
+
+
+def summarize(m: dict, infer_ms: float, seconds: float) -> dict:
+    n, k = int(m["success"].size), int(m["success"].sum())
+    lo, hi = wilson(k, n)
+    d = m["dist"]
+    mean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else None  # noqa: E731
+    return dict(trials=n, successes=k, success_rate=k / max(n, 1), ci95=[lo, hi],
+                steps_to_success=mean(m["steps_to_success"]), path_length=mean(m["path_length"]),
+                reversals=mean(m["reversals"]), diverged=int(m["failed"].sum()),
+                inference_ms_per_action=infer_ms, seconds=seconds,
+                distance_curve=dict(median=np.median(d, 1).tolist(),
+                                    q25=np.quantile(d, 0.25, 1).tolist(),
+                                    q75=np.quantile(d, 0.75, 1).tolist()))
+
+
+# ----------------------------------------------------------------------------- sweep
+def make_trials(env: GraspEnv, condition: str, trials: int):
+    """Scenes for ``trials`` episodes per target object of ``condition`` (held-out seeds)."""
+    prior = scene_lib.make_prior(condition, num_slots=int(env.cfg.num_slots),
+                                 disk_radius=float(env.cfg.disk_radius))
+    targets = np.repeat(np.asarray(prior.targets, np.int32), trials)
+    seeds = eval_seeds(condition, targets.size)
+    keys = jax.vmap(scene_lib.seed_key)(jnp.asarray(seeds))
+    scenes = _sampler(prior)(keys, targets)
+    env_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    names = [objects.NAMES[i] for i in targets]
+    return scenes, env_keys, names, seeds
+
+
+@functools.lru_cache(maxsize=None)
+def _sampler(prior: scene_lib.ScenePrior):
+    return jax.jit(jax.vmap(lambda k, t: scene_lib.sample(k, prior, t)))
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+class Evaluator:
+    """One env; compiled rollouts cached per policy architecture; fixed batch size."""
+
+    def __init__(self, env: GraspEnv, num_steps: int, max_batch: int = 1024):
+        self.env, self.num_steps, self.max_batch = env, int(num_steps), int(max_batch)
+        self._compiled: dict = {}
+
+    def rollout_for(self, key, policy, record_obs=False):
+        k = (key, record_obs)
+        if k not in self._compiled:
+            self._compiled[k] = jax.jit(make_rollout(self.env, policy, self.num_steps,
+                                                     record_obs))
+        return self._compiled[k]
+
+    def run(self, policy, arch_key, params, tokenizer, condition: str, trials: int, seed=0):
+        scenes, env_keys, names, seeds = make_trials(self.env, condition, trials)
+        tokens = jnp.asarray(tokenizer([objects.instruction(n) for n in names]))
+        n = len(names)
+        bsz = min(self.max_batch, n) if self.max_batch else n
+        fn = self.rollout_for(arch_key, policy)
+        parts, t0 = [], time.time()
+        for start in range(0, n, bsz):
+            idx = np.arange(start, start + bsz) % n  # pad the last batch by wrapping around
+            traj = fn(params, _take(env_keys, idx), _take(scenes, idx), tokens[idx],
+                      jax.random.PRNGKey(seed + start))
+            traj = jax.device_get(traj)
+            keep = min(bsz, n - start)
+            parts.append(jax.tree.map(lambda x: x[:, :keep], traj))
+        traj = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
+        metrics = episode_metrics(traj)
+        metrics["objects"] = np.asarray(names)
+        metrics["seeds"] = seeds
+        return metrics, time.time() - t0
+
+
+def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) -> float | None:
+    """Median ms of one policy call (batch 1, observation already rendered)."""
+    if not isinstance(policy, policies.LearnedPolicy):
+        return None
+    scenes, env_keys, names, _ = make_trials(env, "basic", 1)
+    st = jax.vmap(env.reset)(_take(env_keys, np.arange(1)), _take(scenes, np.arange(1)))
+    obs = policies.observe_batch(env, st)
+    tokens = jnp.asarray(tokenizer([objects.instruction(names[0])]))
+    fn = jax.jit(lambda p, o, t, r: policy.chunk(p, o, t, r)[0])
+    jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(0)))
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(i)))
+        times.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def resolve_policy(spec: str, env: GraspEnv, replan_every: int):
+    """(label, policy, params, tokenizer, arch_key) for a checkpoint path or expert/random."""
+    if spec in ("expert", "random"):
+        pol = policies.ExpertPolicy(env) if spec == "expert" else policies.RandomPolicy(env)
+        return spec, pol, None, ByteTokenizer(), spec
+    config, folder = load_checkpoint(spec)
+    check_env_compatible(config, env, spec)
+    pol, params, tok = build_learned(config, folder, env, replan_every)
+    arch = json.dumps(ckpt_lib.config_to_dict(config)["model"], sort_keys=True) + \
+        json.dumps(config.loss.to_dict(), sort_keys=True, default=str)
+    label = os.path.basename(os.path.normpath(spec.replace("/export", ""))) or spec
+    return label, pol, params, tok, arch
+
+
+def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
+             output: str, videos: int = 0) -> dict:
+    env = GraspEnv(config.sim)
+    ev = config.eval
+    resolved = [resolve_policy(c, env, int(ev.replan_every)) for c in checkpoints]  # no compile
+    evaluator = Evaluator(env, int(config.sim.episode_length), int(ev.max_batch))
+    os.makedirs(output, exist_ok=True)
+    results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
+                             replan_every=int(ev.replan_every),
+                             episode_length=int(config.sim.episode_length),
+                             device=jax.devices()[0].device_kind, jax=jax.__version__,
+                             seeds=f"EVAL_SEEDS block per condition from "
+                                   f"{scene_lib.EVAL_SEEDS[0]}"),
+                   policies={})
+    per_episode = {}
+    for label, pol, params, tok, arch in resolved:
+        cells = {}
+        ms = inference_ms(pol, params, env, tok)
+        for cond in conditions:
+            m, secs = evaluator.run(pol, arch, params, tok, cond, trials)
+            cells[cond] = summarize(m, ms, secs)
+            cells[cond]["inference_ms_per_call"] = ms
+            if ms is not None:
+                cells[cond]["inference_ms_per_action"] = ms / int(ev.replan_every)
+            per_episode[(label, cond)] = m
+            print(f"[eval] {label:>12s} {cond:>18s}: {100 * cells[cond]['success_rate']:5.1f}% "
+                  f"of {cells[cond]['trials']} ({secs:.1f} s)", flush=True)
+        results["policies"][label] = cells
+        if videos and isinstance(pol, policies.LearnedPolicy):
+            from posa_jax import viz
+            rec = evaluator.rollout_for(arch, pol, record_obs=True)
+            scenes, env_keys, names, _ = make_trials(env, conditions[0], 1)
+            idx = np.arange(min(videos, len(names)))
+            tokens = jnp.asarray(tok([objects.instruction(names[i]) for i in idx]))
+            traj = jax.device_get(rec(params, _take(env_keys, idx), _take(scenes, idx), tokens,
+                                      jax.random.PRNGKey(7)))
+            viz.write_videos(traj, os.path.join(output, "videos"), label, names, idx)
+    from posa_jax import viz
+    with open(os.path.join(output, "results.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    with open(os.path.join(output, "results.md"), "w") as f:
+        f.write(viz.results_table(results))
+    viz.distance_curves(results, os.path.join(output, "distance_curves.png"))
+    return results
+
+
+def main(argv=None):
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file("config", None, "config file with sim and eval sections")
+    flags.DEFINE_multi_string("checkpoint", None, "workdir/export dir, or expert / random")
+    flags.DEFINE_string("conditions", None, "comma-separated; default config.eval.conditions")
+    flags.DEFINE_integer("trials", None, "episodes per object per condition")
+    flags.DEFINE_string("output", None, "output dir (default <first checkpoint>/eval)")
+    flags.mark_flags_as_required(["config", "checkpoint"])
+
+    def _main(_):
+        f = flags.FLAGS
+        cfg = f.config
+        conds = parse_conditions(f.conditions or cfg.eval.conditions)
+        trials = f.trials or int(cfg.eval.trials)
+        out = f.output or cfg.eval.output or os.path.join(
+            f.checkpoint[0] if os.path.isdir(f.checkpoint[0]) else "runs", "eval")
+        res = evaluate(cfg, f.checkpoint, conds, trials, out, int(cfg.eval.videos))
+        print(open(os.path.join(out, "results.md")).read())
+        print(f"[eval] results in {os.path.abspath(out)}")
+        del res
+
+    app.run(_main, argv=argv)
+
+
+if __name__ == "__main__":
+    main()

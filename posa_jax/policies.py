@@ -1,0 +1,103 @@
+"""Policies as the evaluation loop sees them: batched, pure, with their own state.
+
+Contract (B envs, A = 17): ``init(params, rng, env_states, tokens) -> pstate`` and
+``act(params, pstate, env_states, t, rng) -> (pstate, actions [B, A], info)`` where ``t`` is
+the (unbatched) control step. ``params`` is an argument, not a closure, so one compiled
+rollout serves every checkpoint of the same architecture.
+
+- ``LearnedPolicy``: a PosA policy. Every ``replan_every`` steps it observes (renders both
+  cameras), samples a 30-step chunk and executes its first ``replan_every`` actions (receding
+  horizon). Default 10 of 30: at 20 Hz the policy re-looks every 0.5 s, which corrects drift
+  from the open-loop part of the chunk while calling the network 3x less than every-5; chunk
+  execution without replanning (30 of 30) made contact-rich grasps brittle in openpi/ACT-style
+  systems. The anchor maps of the last replan are kept in the state (for videos).
+- ``ExpertPolicy``: the scripted expert through the same path (a harness check).
+- ``RandomPolicy``: uniform joint targets and gripper commands (must score 0).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from posa_jax.data import stats as stats_lib
+from posa_jax.models import policy as policy_lib
+from posa_jax.sim import assets
+from posa_jax.sim.expert import Expert
+
+
+def observe_batch(env, env_states) -> dict:
+    obs = jax.vmap(env.observe)(env_states)
+    obs["images"] = jnp.stack([obs["head_image"], obs["wrist_image"]], axis=1)
+    return obs
+
+
+class LearnedPolicy:
+    def __init__(self, env, model: policy_lib.PosAPolicy, stats: dict, replan_every: int = 10,
+                 flow_steps: int | None = None):
+        chunk = model.config.model.chunk
+        if not 1 <= replan_every <= chunk:
+            raise ValueError(f"replan_every={replan_every} must be in [1, chunk={chunk}]")
+        self.env, self.model, self.stats = env, model, stats
+        self.k, self.flow_steps = int(replan_every), flow_steps
+        self.name = "posa"
+
+    def chunk(self, params, obs: dict, tokens, rng):
+        """obs from ``observe_batch`` -> (raw actions [B, T, A], anchor maps [B, Q, C, N])."""
+        state = stats_lib.normalize(obs["state"], self.stats, "state")
+        inputs = dict(images=obs["images"], tokens=tokens, state=state)
+        acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,
+                                              return_encoding=True)
+        maps = jax.nn.sigmoid(enc["anchor_logits"])
+        return stats_lib.unnormalize(acts, self.stats, "action"), maps
+
+    def init(self, params, rng, env_states, tokens):
+        b = tokens.shape[0]
+        m = self.model.config.model
+        q = 2 if self.model.config.loss.use_end_branch else 1
+        gh = m.image_size // m.clip_vision.patch_size
+        return dict(tokens=tokens, chunk=jnp.zeros((b, m.chunk, m.action_dim), jnp.float32),
+                    maps=jnp.zeros((b, q, m.num_cameras, gh * gh), jnp.float32))
+
+    def act(self, params, pstate, env_states, t, rng):
+        def replan(_):
+            acts, maps = self.chunk(params, observe_batch(self.env, env_states),
+                                    pstate["tokens"], rng)
+            return acts.astype(jnp.float32), maps.astype(jnp.float32)
+
+        chunk, maps = jax.lax.cond(t % self.k == 0, replan,
+                                   lambda _: (pstate["chunk"], pstate["maps"]), None)
+        pstate = dict(pstate, chunk=chunk, maps=maps)
+        return pstate, chunk[:, t % self.k], {"maps": maps}
+
+
+class ExpertPolicy:
+    def __init__(self, env):
+        self.env, self.expert, self.name = env, Expert(env), "expert"
+
+    def init(self, params, rng, env_states, tokens):
+        keys = jax.random.split(rng, tokens.shape[0])
+        return jax.vmap(self.expert.init)(keys, env_states)
+
+    def act(self, params, pstate, env_states, t, rng):
+        acts, pstate = jax.vmap(self.expert.act)(pstate, env_states)
+        return pstate, acts, {}
+
+
+class RandomPolicy:
+    def __init__(self, env):
+        self.env, self.name = env, "random"
+        lo, hi = np.asarray(assets.ARM_RANGE, np.float32).T
+        self.lo, self.hi = jnp.asarray(lo), jnp.asarray(hi)
+
+    def init(self, params, rng, env_states, tokens):
+        return {}
+
+    def act(self, params, pstate, env_states, t, rng):
+        b = env_states.t.shape[0]
+        kq, kg = jax.random.split(rng)
+        q = jax.random.uniform(kq, (b, 7), jnp.float32, self.lo, self.hi)
+        g = jax.random.bernoulli(kg, 0.5, (b, 1)).astype(jnp.float32)
+        ee = jnp.zeros((b, 9), jnp.float32)
+        return pstate, jnp.concatenate([ee, q, g], axis=1), {}

@@ -1,0 +1,99 @@
+"""The evaluation harness on CPU: it tells the expert (>= 90%) from a random policy (0%)
+through the same compiled path, keeps its seeds apart from generation, and refuses bad input
+before compiling."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from posa_jax import evaluate as E
+from posa_jax.sim import objects, scene as scene_lib
+from posa_jax.sim.defaults import sim_config
+from posa_jax.sim.env import GraspEnv
+
+TRIALS = 4  # episodes per training object
+
+
+@pytest.fixture(scope="module")
+def env():
+    cfg = sim_config()
+    cfg.image_size = 32
+    return GraspEnv(cfg)
+
+
+@pytest.fixture(scope="module")
+def evaluator(env):
+    return E.Evaluator(env, int(env.cfg.episode_length), max_batch=0)
+
+
+def run(evaluator, env, spec):
+    label, pol, params, tok, arch = E.resolve_policy(spec, env, 10)
+    metrics, _ = evaluator.run(pol, arch, params, tok, "basic", TRIALS)
+    return metrics
+
+
+def test_expert_succeeds_and_random_fails_through_the_same_path(evaluator, env):
+    expert = run(evaluator, env, "expert")
+    n = expert["success"].size
+    assert n == TRIALS * len(objects.TRAIN_NAMES)
+    assert expert["success"].mean() >= 0.9, expert["success"]
+    assert np.isfinite(expert["steps_to_success"][expert["success"]]).all()
+    assert (expert["path_length"][expert["success"]] > 0.05).all()
+    # the distance to the grasp point shrinks for the expert
+    d = expert["dist"]
+    assert np.median(d[-1]) < 0.5 * np.median(d[0])
+    rand = run(evaluator, env, "random")
+    assert rand["success"].sum() == 0
+    summary = E.summarize(expert, None, 1.0)
+    lo, hi = summary["ci95"]
+    assert lo <= summary["success_rate"] <= hi
+
+
+def test_eval_seeds_are_disjoint_from_generation_seeds():
+    gen = [s for _, _, s in scene_lib.protocol(["bread", "carrot"])]
+    lo, hi = scene_lib.TRAIN_SEEDS
+    assert min(gen) >= lo and max(gen) < hi
+    for cond in scene_lib.CONDITIONS:
+        ev = E.eval_seeds(cond, 1000)
+        assert not set(ev.tolist()) & set(range(lo, hi))
+    blocks = [set(E.eval_seeds(c, 500).tolist()) for c in scene_lib.CONDITIONS]
+    assert sum(len(b) for b in blocks) == len(set().union(*blocks))
+    with pytest.raises(ValueError, match="eval seeds must lie"):
+        scene_lib.check_seeds([5], "eval")
+
+
+def test_wilson_interval_closed_form():
+    lo, hi = E.wilson(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
+    assert E.wilson(0, 20)[0] == 0.0 and E.wilson(20, 20)[1] == 1.0
+
+
+def test_bad_input_is_refused_before_compiling(tmp_path, env):
+    with pytest.raises(ValueError, match="valid: basic, unseen_background"):
+        E.parse_conditions("basic,foggy")
+    from tests.test_policy import load_config
+    cfg = load_config("tiny")
+    cfg.model.image_size = 64
+    cfg.model.num_cameras = 1
+    folder = tmp_path / "run" / "export"
+    os.makedirs(folder)
+    (folder / "config.json").write_text(cfg.to_json())
+    with pytest.raises(ValueError, match="model.num_cameras: checkpoint 1 vs env 2") as err:
+        E.resolve_policy(str(tmp_path / "run"), env, 10)
+    assert "model.image_size: checkpoint 64 vs env 32" in str(err.value)
+    with pytest.raises(FileNotFoundError, match="not a trained run"):
+        E.resolve_policy(str(tmp_path), env, 10)
+
+
+def test_results_table_and_plots(tmp_path, evaluator, env):
+    from posa_jax import viz
+    m = run(evaluator, env, "expert")
+    res = dict(meta=dict(conditions=["basic"]), policies={"expert": {
+        "basic": E.summarize(m, None, 1.0)}})
+    json.dumps(res)
+    table = viz.results_table(res)
+    assert "| expert |" in table and "[" in table
+    viz.distance_curves(res, str(tmp_path / "d.png"))
+    assert (tmp_path / "d.png").stat().st_size > 1000
