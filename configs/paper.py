@@ -21,8 +21,9 @@ def get_config():
                          mlp_dim=2048, embed_dim=512, eos_token_id=49407)
     m.clip_vision = vit_config("clip", 224, 16, width=768, depth=12, num_heads=12, mlp_dim=3072,
                                embed_dim=512)
-    # facebook/dinov2-base: position embeddings for a 518 px (37x37) grid, interpolated to 16x16.
-    m.dino = vit_config("dinov2", 518, 14, width=768, depth=12, num_heads=12, mlp_dim=3072)
+    # facebook/dinov2-base stores position embeddings for a 518 px (37x37) grid; the loader
+    # interpolates them once to this 224 px (16x16) grid, as transformers does on every call.
+    m.dino = vit_config("dinov2", 224, 14, width=768, depth=12, num_heads=12, mlp_dim=3072)
     m.anchor.dim = 512
     m.anchor.num_heads = 8
     m.flow.width = 256

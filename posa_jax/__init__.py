@@ -3,13 +3,23 @@
 Importing the package sets one XLA flag on the CPU backend: XLA's CPU fusion emitters make
 MuJoCo MJX about three orders of magnitude slower (measured on 2-core CPUs, jax 0.9-0.10), so
 ``--xla_cpu_use_fusion_emitters=false`` is appended to ``XLA_FLAGS`` unless the user already set
-that flag. The flag only affects the CPU backend and must be set before the backend starts.
+that flag, for jaxlib older than 0.11 (which removed it). The flag only affects the CPU backend and must be set before the backend starts.
 """
 
+import importlib.metadata as _metadata
 import os as _os
 
+
+def _jaxlib_version() -> tuple[int, ...]:
+    try:
+        return tuple(int(p) for p in _metadata.version("jaxlib").split(".")[:2])
+    except (_metadata.PackageNotFoundError, ValueError):
+        return (0, 0)
+
+
 _FLAG = "--xla_cpu_use_fusion_emitters"
-if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
+# jaxlib >= 0.11 no longer knows the flag (and aborts on unknown XLA flags).
+if _FLAG not in _os.environ.get("XLA_FLAGS", "") and _jaxlib_version() < (0, 11):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + f" {_FLAG}=false").strip()
 
 __version__ = "0.1.0"

@@ -32,7 +32,8 @@ def vit_config(style: str, image_size: int, patch_size: int, width: int, depth: 
     return ml_collections.ConfigDict(dict(
         style=style, image_size=image_size, patch_size=patch_size, width=width, depth=depth,
         num_heads=num_heads, mlp_dim=mlp_dim, embed_dim=embed_dim,
-        layer_norm_eps=1e-5 if style == "clip" else 1e-6, layer_scale_init=1.0))
+        layer_norm_eps=1e-5 if style == "clip" else 1e-6, layer_scale_init=1.0,
+        attention_impl="xla"))  # "cudnn": fused attention on GPU (bf16)
 
 
 def text_config(vocab_size: int, context_length: int, width: int, depth: int, num_heads: int,

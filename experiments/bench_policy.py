@@ -1,0 +1,212 @@
+"""Speed of the paper configuration on one GPU, with the PyTorch peer measured in the same run.
+
+    python experiments/bench_policy.py [--out experiments/results/bench_policy.json] [--quick]
+
+(a) encoders: our CLIP-B/16 vision + DINOv2-B/14 on 2 camera images (batch 1) vs
+    transformers' CLIPVisionModel + Dinov2Model in PyTorch eager, bf16 and fp32, random
+    weights, same sizes; (b) the full policy call (2 cameras, 10 flow steps) at batch 1 and 32;
+(c) the train step at batch 16 and 64: samples/s, images/s, MFU from XLA's counted FLOPs,
+peak device memory. ``--quick`` shrinks everything to run on a CPU in a minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import posa_jax  # noqa: E402,F401
+from posa_jax.models import policy as P  # noqa: E402
+from posa_jax.models.vit import ViT  # noqa: E402
+from posa_jax.training import init_train_state, make_optimizer, make_train_step  # noqa: E402
+
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12}  # dense bf16 tensor-core peak, SXM
+
+
+def commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "HEAD"], text=True).strip()
+    except Exception:  # noqa: BLE001 - the device copy has no .git
+        return os.environ.get("POSA_COMMIT", "unknown")
+
+
+def timed(fn, *args, repeats=30, warmup=3):
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), float(np.percentile(ts, 90))
+
+
+def load_config(quick: bool):
+    import importlib.util
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs",
+                        "tiny.py" if quick else "paper.py")
+    spec = importlib.util.spec_from_file_location("cfg", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
+
+
+def bench_encoders(config, attention_impl, repeats):
+    out = {}
+    size = config.model.image_size
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size, 3)), jnp.float32)
+    for dtype_name, dtype in (("bf16", jnp.bfloat16), ("fp32", jnp.float32)):
+        impl = attention_impl if dtype_name == "bf16" else "xla"
+        clip = ViT(**config.model.clip_vision.to_dict() | {"attention_impl": impl}, dtype=dtype)
+        dino = ViT(**config.model.dino.to_dict() | {"attention_impl": impl}, dtype=dtype)
+        pc = jax.jit(clip.init)(jax.random.key(0), x)
+        pd = jax.jit(dino.init)(jax.random.key(1), x)
+        fn = jax.jit(lambda a, b, im: (clip.apply(a, im)["patch_tokens"],
+                                       dino.apply(b, im)["patch_tokens"]))
+        med, p90 = timed(fn, pc, pd, x, repeats=repeats)
+        out[f"jax_{dtype_name}_ms"] = 1e3 * med
+        out[f"jax_{dtype_name}_p90_ms"] = 1e3 * p90
+    return out
+
+
+def bench_torch_encoders(config, repeats):
+    try:
+        import torch
+        from transformers import CLIPVisionConfig, CLIPVisionModel, Dinov2Config, Dinov2Model
+    except Exception as err:  # noqa: BLE001
+        return {"torch_error": repr(err)}
+    if not torch.cuda.is_available():
+        return {"torch_error": "no CUDA for torch"}
+    cv, dv = config.model.clip_vision, config.model.dino
+    clip = CLIPVisionModel(CLIPVisionConfig(
+        hidden_size=cv.width, num_hidden_layers=cv.depth, num_attention_heads=cv.num_heads,
+        intermediate_size=cv.mlp_dim, image_size=cv.image_size, patch_size=cv.patch_size))
+    dino = Dinov2Model(Dinov2Config(
+        hidden_size=dv.width, num_hidden_layers=dv.depth, num_attention_heads=dv.num_heads,
+        mlp_ratio=dv.mlp_dim // dv.width, image_size=518, patch_size=dv.patch_size))
+    out = {"torch": torch.__version__}
+    size = config.model.image_size
+    for name, dtype in (("bf16", torch.bfloat16), ("fp32", torch.float32)):
+        c, d = clip.to("cuda", dtype).eval(), dino.to("cuda", dtype).eval()
+        x = torch.randn(2, 3, size, size, device="cuda", dtype=dtype)
+        with torch.inference_mode():
+            for _ in range(3):
+                c(pixel_values=x), d(pixel_values=x)
+            torch.cuda.synchronize()
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                c(pixel_values=x).last_hidden_state, d(pixel_values=x).last_hidden_state
+                torch.cuda.synchronize()
+                ts.append(time.perf_counter() - t0)
+        out[f"torch_eager_{name}_ms"] = 1e3 * float(np.median(ts))
+    del clip, dino
+    torch.cuda.empty_cache()
+    return out
+
+
+def synthetic_batch(config, b):
+    m = config.model
+    rng = np.random.default_rng(0)
+    k = np.array([[m.image_size, 0, m.image_size / 2], [0, m.image_size, m.image_size / 2],
+                  [0, 0, 1]], np.float32)
+    pose = np.eye(4, dtype=np.float32)
+    pose[2, 3] = -1.0
+    return dict(
+        images=rng.integers(0, 255, (b, m.num_cameras, m.image_size, m.image_size, 3), np.uint8),
+        tokens=np.tile(np.arange(m.text.context_length, dtype=np.int32) % 300 + 1, (b, 1)),
+        state=rng.normal(size=(b, m.state_dim)).astype(np.float32),
+        actions=rng.normal(size=(b, m.chunk, m.action_dim)).astype(np.float32),
+        action_mask=np.ones((b, m.chunk), bool),
+        ee_pos=rng.uniform(-0.2, 0.2, (b, 3)).astype(np.float32),
+        task_point=rng.uniform(-0.2, 0.2, (b, 3)).astype(np.float32),
+        task_valid=np.ones((b,), bool),
+        cam_K=np.broadcast_to(k, (b, m.num_cameras, 3, 3)).copy(),
+        cam_pose=np.broadcast_to(pose, (b, m.num_cameras, 4, 4)).copy())
+
+
+def peak_bytes():
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="experiments/results/bench_policy.json")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--attention", default="cudnn", help="bf16 attention implementation")
+    args = ap.parse_args()
+    repeats = 5 if args.quick else 30
+    config = load_config(args.quick)
+    config.train.compute_dtype = "bfloat16"
+    impl = "xla" if args.quick else args.attention
+    for name in ("clip_vision", "dino"):
+        config.model[name].attention_impl = impl
+    dev = jax.devices()[0]
+    res = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
+               python=platform.python_version(), commit=commit(), config="tiny" if args.quick
+               else "paper", attention_impl=impl, batch_images_per_sample=2)
+    print(json.dumps(res), flush=True)
+    res["encoders"] = bench_encoders(config, impl, repeats)
+    res["encoders"].update(bench_torch_encoders(config, repeats) if not args.quick else {})
+    print(json.dumps(res["encoders"]), flush=True)
+
+    model = P.build_policy(config, [49406, 320, 49407])
+    params = jax.jit(lambda r: P.init_params(model, r))(jax.random.key(0))
+    res["params"] = int(sum(x.size for x in jax.tree.leaves(params)))
+    call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))
+    res["policy_call"] = {}
+    for b in (1, 32):
+        obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
+               if k in P.OBS_KEYS}
+        med, p90 = timed(call, params, obs, jax.random.key(1), repeats=repeats)
+        res["policy_call"][f"batch{b}"] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
+                                               flow_steps=config.loss.flow_steps)
+        print(b, res["policy_call"][f"batch{b}"], flush=True)
+
+    tx = make_optimizer(config.optim, params)
+    step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
+    res["train_step"] = {}
+    kind = next((k for k in PEAK_BF16 if k in dev.device_kind), None)
+    for b in (16, 64) if not args.quick else (8,):
+        state = init_train_state(params, tx, jax.random.PRNGKey(0))
+        batch = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()}
+        lowered = step.lower(state, batch)
+        compiled = lowered.compile()
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        flops = float(cost.get("flops", 0.0)) if cost else 0.0
+        state, _ = compiled(state, batch)
+        jax.block_until_ready(state)
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            state, metrics = compiled(state, batch)
+            jax.block_until_ready(metrics["loss"])
+            ts.append(time.perf_counter() - t0)
+        med = float(np.median(ts))
+        entry = dict(step_ms=1e3 * med, samples_per_s=b / med, images_per_s=2 * b / med,
+                     flops_per_step=flops, peak_bytes=peak_bytes())
+        if kind and flops:
+            entry["mfu"] = flops / med / PEAK_BF16[kind]
+        res["train_step"][f"batch{b}"] = entry
+        print(b, entry, flush=True)
+        del state
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=2)
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
