@@ -54,7 +54,7 @@ def build_model_and_params(config, tokenizer):
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
     params = jax.jit(lambda r: policy_lib.init_params(model, r))(jax.random.key(config.seed))
     if config.pretrained.clip or config.pretrained.dino:
-        from posa_jax.weights import load_pretrained_into
+        from posa_jax.pretrained import load_pretrained_into
         params = load_pretrained_into(params, config)
     return model, params
 
