@@ -316,6 +316,8 @@ def main(argv=None):
     flags.mark_flags_as_required(["config", "checkpoint"])
 
     def _main(_):
+        from absl import logging
+        logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         f = flags.FLAGS
         cfg = f.config
         conds = parse_conditions(f.conditions or cfg.eval.conditions)

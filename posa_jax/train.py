@@ -232,6 +232,8 @@ def main(argv=None):
     flags.mark_flags_as_required(["config", "workdir"])
 
     def _main(_):
+        from absl import logging
+        logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
         print(json.dumps(summary, indent=2))
 

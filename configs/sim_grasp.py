@@ -1,0 +1,58 @@
+"""The simulated grasp task on one GPU: 96 px cameras, small random-init ViTs, the paper's
+flow transformer (8 layers, 4 heads, width 256), 1200 demos (6 objects x 25 cells x 8).
+
+    python -m posa_jax.data.generate --config configs/sim_grasp.py
+    python -m posa_jax.train --config configs/sim_grasp.py --workdir runs/grasp
+    python -m posa_jax.evaluate --config configs/sim_grasp.py --checkpoint runs/grasp
+"""
+
+import ml_collections
+
+from posa_jax.config import base_config, text_config, vit_config
+from posa_jax.evaluate import eval_defaults
+from posa_jax.sim import objects
+from posa_jax.sim.defaults import sim_config
+
+
+def get_config():
+    c = base_config()
+    c.sim = sim_config()
+    c.sim.image_size = 96
+    g = c.generate = ml_collections.ConfigDict()
+    g.objects = objects.TRAIN_NAMES
+    g.demos_per_cell = 8
+    g.first_seed = 0
+    g.num_episodes = 0             # 0: the whole protocol
+    g.batch_size = 256
+    g.data_dir = c.data.get_ref("dir")
+    g.name = c.data.get_ref("name")
+    g.overwrite = False
+    c.data.dir = "data_dir"
+
+    m = c.model
+    m.image_size = 96
+    m.text = text_config(258, 77, width=128, depth=2, num_heads=4, mlp_dim=512, embed_dim=128,
+                         eos_token_id=257)
+    # CLIP-like patch 8 -> a 12x12 anchor grid (the paper's sigmas then cover several patches);
+    # DINOv2-like patch 12 -> 8x8 refined tokens per camera.
+    m.clip_vision = vit_config("clip", 96, 8, width=128, depth=4, num_heads=4, mlp_dim=512,
+                               embed_dim=128)
+    m.dino = vit_config("dinov2", 96, 12, width=128, depth=4, num_heads=4, mlp_dim=512)
+    m.anchor.dim = 128
+    m.anchor.num_heads = 4
+    m.flow.width = 256
+    m.flow.depth = 8
+    m.flow.num_heads = 4
+
+    c.train.batch_size = 64
+    c.train.num_steps = 20_000
+    c.train.compute_dtype = "bfloat16"
+    c.train.log_every = 100
+    c.train.checkpoint_every = 1000
+    c.train.val_every = 1000
+    c.optim.warmup_steps = 500
+    c.optim.total_steps = 20_000
+    c.optim.anchor_warmup_steps = 2000  # the paper's 10% anchor-only stage
+
+    c.eval = eval_defaults()
+    return c
