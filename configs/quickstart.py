@@ -43,8 +43,9 @@ def get_config():
 
     c.eval = eval_defaults()
     c.eval.conditions = "basic,unseen_lighting"
-    c.eval.trials = 2
-    c.eval.max_batch = 12
+    c.eval.trials = 4
+    c.eval.objects = c.generate.objects  # judge on the objects it was trained on
+    c.eval.max_batch = 8
     c.eval.videos = 1
     c.eval.output = ""
     return c

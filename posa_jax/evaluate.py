@@ -41,7 +41,7 @@ REVERSAL_DEADBAND = 0.002  # m per control step
 def eval_defaults() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         conditions=",".join(scene_lib.CONDITIONS), trials=100, replan_every=10, videos=2,
-        output="", max_batch=1024))
+        output="", max_batch=1024, objects=()))  # objects: targets; () = the condition's
 
 
 def parse_conditions(text: str) -> list[str]:
@@ -169,16 +169,20 @@ def summarize(m: dict, infer_ms: float, seconds: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- sweep
-def make_trials(env: GraspEnv, condition: str, trials: int):
-    """Scenes for ``trials`` episodes per target object of ``condition`` (held-out seeds)."""
+def make_trials(env: GraspEnv, condition: str, trials: int, targets=None):
+    """Scenes for ``trials`` episodes per target object of ``condition`` (held-out seeds).
+    ``targets``: object names (default: the condition's; ignored for unseen_objects, whose
+    targets are the held-out set)."""
+    if condition == "unseen_objects" or not targets:
+        targets = None
     prior = scene_lib.make_prior(condition, num_slots=int(env.cfg.num_slots),
-                                 disk_radius=float(env.cfg.disk_radius))
-    targets = np.repeat(np.asarray(prior.targets, np.int32), trials)
-    seeds = eval_seeds(condition, targets.size)
+                                 disk_radius=float(env.cfg.disk_radius), targets=targets)
+    ids = np.repeat(np.asarray(prior.targets, np.int32), trials)
+    seeds = eval_seeds(condition, ids.size)
     keys = jax.vmap(scene_lib.seed_key)(jnp.asarray(seeds))
-    scenes = _sampler(prior)(keys, targets)
+    scenes = _sampler(prior)(keys, ids)
     env_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-    names = [objects.NAMES[i] for i in targets]
+    names = [objects.NAMES[i] for i in ids]
     return scenes, env_keys, names, seeds
 
 
@@ -205,8 +209,9 @@ class Evaluator:
                                                      record_obs))
         return self._compiled[k]
 
-    def run(self, policy, arch_key, params, tokenizer, condition: str, trials: int, seed=0):
-        scenes, env_keys, names, seeds = make_trials(self.env, condition, trials)
+    def run(self, policy, arch_key, params, tokenizer, condition: str, trials: int, seed=0,
+            targets=None):
+        scenes, env_keys, names, seeds = make_trials(self.env, condition, trials, targets)
         tokens = jnp.asarray(tokenizer([objects.instruction(n) for n in names]))
         n = len(names)
         bsz = min(self.max_batch, n) if self.max_batch else n
@@ -277,7 +282,8 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
         cells = {}
         ms = inference_ms(pol, params, env, tok)
         for cond in conditions:
-            m, secs = evaluator.run(pol, arch, params, tok, cond, trials)
+            m, secs = evaluator.run(pol, arch, params, tok, cond, trials,
+                                    targets=tuple(ev.objects) or None)
             cells[cond] = summarize(m, ms, secs)
             cells[cond]["inference_ms_per_call"] = ms
             if ms is not None:

@@ -33,7 +33,7 @@ def run(config, workdir: str) -> dict:
     out["generate_seconds"] = time.time() - t0
 
     t0 = time.time()
-    run_dir = os.path.join(workdir, "train")
+    run_dir = os.path.join(workdir, "posa")
     out["train"] = train(config, run_dir)
     out["train_seconds"] = time.time() - t0
 

@@ -121,3 +121,23 @@ def test_bad_inputs(tmp_path, data_dir):
     assert (tmp_path / "w2" / "config.json").read_text() == before
     out = run(cli(tmp_path / "w3", data_dir, "--config.train.batchsize=4"))
     assert out.returncode != 0 and "batchsize" in out.stderr
+
+
+def test_data_parallel_on_4_fake_devices_then_resume_on_1(tmp_path, data_dir):
+    """The same command on 4 (fake CPU) devices: the batch is split over the data mesh, the
+    checkpoint is written once, and a 1-device run restores it and carries on."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                        " --xla_force_host_platform_device_count=4").strip()
+    work = tmp_path / "dp"
+    four = run(cli(work, data_dir, "--config.train.num_steps=10",
+                   "--config.train.checkpoint_every=10"), env=env)
+    assert four.returncode == 0, four.stderr[-3000:]
+    assert '"devices": 4' in four.stdout
+    assert sorted(p.name for p in (work / "checkpoints").iterdir()) == ["10"]
+    one = run(cli(work, data_dir, "--config.train.num_steps=12",
+                  "--config.train.checkpoint_every=12"))
+    assert one.returncode == 0, one.stderr[-3000:]
+    assert "resumed" in one.stderr and '"devices": 1' in one.stdout
+    bad = run(cli(tmp_path / "odd", data_dir, "--config.train.batch_size=6"), env=env)
+    assert bad.returncode != 0 and "not divisible by the 4 devices" in bad.stderr
