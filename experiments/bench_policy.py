@@ -145,8 +145,10 @@ def main():
     ap.add_argument("--out", default="experiments/results/bench_policy.json")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--attention", default="cudnn", help="bf16 attention implementation")
+    ap.add_argument("--train-batches", default="16,64", help="train-step batch sizes")
+    ap.add_argument("--repeats", type=int, default=30)
     args = ap.parse_args()
-    repeats = 5 if args.quick else 30
+    repeats = 5 if args.quick else args.repeats
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
     impl = "xla" if args.quick else args.attention
@@ -178,7 +180,7 @@ def main():
     step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
     res["train_step"] = {}
     kind = next((k for k in PEAK_BF16 if k in dev.device_kind), None)
-    for b in (16, 64) if not args.quick else (8,):
+    for b in (8,) if args.quick else [int(x) for x in args.train_batches.split(",")]:
         state = init_train_state(params, tx, jax.random.PRNGKey(0))
         batch = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()}
         lowered = step.lower(state, batch)
