@@ -66,7 +66,8 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
     loader = WindowLoader(ds, tokenizer, ds.stats, per_host_batch, chunk=m.chunk,
                           seed=config.seed, shuffle=shuffle,
                           block_episodes=config.data.block_episodes,
-                          prefetch=config.data.prefetch)
+                          prefetch=config.data.prefetch, num_shards=jax.process_count(),
+                          shard_index=jax.process_index())
     return ds, loader
 
 

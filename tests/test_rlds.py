@@ -213,7 +213,8 @@ def test_stats_json_matches_numpy(written, episodes):
 
 def test_normalize_round_trip_and_floor():
     x = np.array([[1.0, 5.0], [3.0, 5.0]], np.float32)  # second dim is constant
-    stats = {"std_floor": 1e-3, "state": stats_lib.array_stats(x), "action": stats_lib.array_stats(x)}
+    entry = stats_lib.array_stats(x)
+    stats = {"std_floor": 1e-3, "state": entry, "action": entry}
     y = stats_lib.normalize(x, stats, "state")
     assert y.dtype == np.float32
     np.testing.assert_allclose(y, [[-1.0, 0.0], [1.0, 0.0]])
@@ -266,9 +267,11 @@ def test_windows_at_episode_end(written, episodes):
     np.testing.assert_array_equal(mid["actions"], norm[3:33])
     np.testing.assert_array_equal(mid["images"][0], want["head_image"][3])
     np.testing.assert_array_equal(mid["images"][1], want["wrist_image"][3])
-    np.testing.assert_array_equal(mid["state"], stats_lib.normalize(want["state"][3], stats, "state"))
+    want_state = stats_lib.normalize(want["state"][3], stats, "state")
+    np.testing.assert_array_equal(mid["state"], want_state)
     np.testing.assert_array_equal(mid["ee_pos"], want["ee_pos"][3])
-    np.testing.assert_array_equal(mid["tokens"], ByteTokenizer(48)([want["language_instruction"]])[0])
+    want_tokens = ByteTokenizer(48)([want["language_instruction"]])[0]
+    np.testing.assert_array_equal(mid["tokens"], want_tokens)
     close, release = length // 3, 2 * length // 3  # the synthetic gripper events
     np.testing.assert_array_equal(mid["task_point"], want["ee_pos"][close])
     at_event = windows.window_at(prep, close)
@@ -362,14 +365,23 @@ def test_prefetch_to_device_tracks_position(written):
     assert sharded["actions"].sharding == sharding
 
 
-def test_decode_workers_give_the_same_batches(written):
+def test_decode_threads_give_the_same_batches(written):
     n = len(make_loader(written)) + 3
     want = take(iter(make_loader(written)), n)
-    loader = make_loader(written, decode_workers=2)
+    loader = make_loader(written, decode_threads=2)
     try:
         assert_same_batches(take(iter(loader), n), want)
     finally:
         loader.close()
-    with pytest.raises(ValueError, match="decode_workers > 0 needs a dataset"):
-        windows.WindowLoader([make_episode(0)], ByteTokenizer(), loader.stats, 4,
-                             decode_workers=1)
+
+
+def test_shards_split_global_batches(written):
+    whole = take(iter(make_loader(written, batch_size=16)), 4)
+    parts = [take(iter(make_loader(written, batch_size=8, num_shards=2, shard_index=h)), 4)
+             for h in range(2)]
+    for k in range(4):
+        for key in whole[k]:
+            np.testing.assert_array_equal(
+                whole[k][key], np.concatenate([parts[0][k][key], parts[1][k][key]]))
+    with pytest.raises(ValueError, match="shard_index 2 must be in"):
+        make_loader(written, num_shards=2, shard_index=2)

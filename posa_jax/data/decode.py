@@ -1,35 +1,22 @@
-"""Episode decoding for the window loader: in the calling thread, or ahead in worker processes.
+"""Episode decoding for the window loader: in the producer thread, or ahead in a thread pool.
 
-Decoding one RLDS episode (reading its record and parsing the whole protobuf) is the loader's
-main cost and holds the GIL, so threads do not help; processes do. ``ProcessDecoder`` keeps up
-to ``ahead`` episodes decoding in a spawn-started process pool, in the order the loader will
-first need them (``plan``). Results are the same as decoding in place, only earlier; the
-loader's order and its position never depend on them.
+Decoding one RLDS episode (reading its array_record record, parsing the protobuf, stacking
+the steps) is the loader's main cost once blocks do not fit in memory. ``ThreadDecoder`` keeps
+up to ``ahead`` episodes decoding in threads, in the order the loader will first need them
+(``plan``), so the C++ record read may overlap window assembly (not yet measured on the GPU
+host: off by default). Results are the same as decoding in place, only earlier: the loader's
+order and position never depend on them. (Worker processes were measured on the GPU host and
+dropped: 2-8 of them gave no gain, moving a decoded episode back through a pipe costs about
+as much as decoding it.)
 """
 
 from __future__ import annotations
 
 import collections
-import multiprocessing
-import os
-from collections.abc import Callable, Iterable
-from concurrent.futures import Future, ProcessPoolExecutor
-from typing import Any
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
-
-_WORKER: dict[str, Any] = {}
-
-
-def _open_in_worker(path: str, split: str) -> None:
-    from posa_jax.data import rlds  # imported in the child process
-
-    data_dir, name = os.path.split(os.path.dirname(path))
-    _WORKER["dataset"] = rlds.load_dataset(data_dir, name, split, version=os.path.basename(path))
-
-
-def _decode_in_worker(i: int) -> dict:
-    return _WORKER["dataset"][i]
 
 
 def first_use_order(episodes: np.ndarray) -> np.ndarray:
@@ -58,18 +45,17 @@ class InlineDecoder:
         pass
 
 
-class ProcessDecoder:
-    """Decodes episodes of one written split in ``workers`` processes, ``ahead`` at a time."""
+class ThreadDecoder:
+    """Decodes ``dataset[i]`` in ``threads`` threads, up to ``ahead`` episodes before use."""
 
-    def __init__(self, path: str, split: str, workers: int, ahead: int | None = None):
-        if workers < 1:
-            raise ValueError(f"decode workers must be >= 1, got {workers}")
-        self._pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_open_in_worker, initargs=(path, split))
-        self._ahead = max(1, int(ahead if ahead is not None else 2 * workers))
+    def __init__(self, dataset, threads: int, ahead: int | None = None):
+        if threads < 1:
+            raise ValueError(f"decode threads must be >= 1, got {threads}")
+        self._dataset = dataset
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="episode-decode")
+        self._ahead = max(1, int(ahead if ahead is not None else 2 * threads))
         self._pending: collections.OrderedDict[int, Future] = collections.OrderedDict()
-        self._order: Iterable[int] = iter(())
+        self._order: Iterator[int] = iter(())
         self._skip: Callable[[int], bool] = lambda i: False
 
     def plan(self, order: Iterable[int], skip: Callable[[int], bool] = lambda i: False) -> None:
@@ -86,7 +72,7 @@ class ProcessDecoder:
             if i is None:
                 return
             if i not in self._pending and not self._skip(i):
-                self._pending[i] = self._pool.submit(_decode_in_worker, i)
+                self._pending[i] = self._pool.submit(self._dataset.__getitem__, i)
 
     def discard(self, i: int) -> None:
         """Episode i was found elsewhere (a cache): drop its decode, make room for the next."""
@@ -98,7 +84,7 @@ class ProcessDecoder:
     def get(self, i: int) -> dict:
         future = self._pending.pop(i, None)
         if future is None:  # not planned (or evicted and needed again): decode now
-            future = self._pool.submit(_decode_in_worker, i)
+            future = self._pool.submit(self._dataset.__getitem__, i)
         self._top_up()
         return future.result()
 

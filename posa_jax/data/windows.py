@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from posa_jax.data import stats as stats_lib
-from posa_jax.data.decode import InlineDecoder, ProcessDecoder, first_use_order
+from posa_jax.data.decode import InlineDecoder, ThreadDecoder, first_use_order
 
 CHUNK = 30
 
@@ -132,20 +132,34 @@ class WindowLoader:
     ``dataset``: anything with ``len`` and ``dataset[i]`` -> episode dict (an
     ``rlds.EpisodeDataset``, or a list of episode dicts); its ``episode_lengths`` attribute is
     used when present. ``stats``: the dataset's normalisation statistics. ``prefetch``: batches
-    a background thread builds ahead (0: build in the caller's thread). ``decode_workers``:
-    processes that decode episodes ahead (0: decode in the loader's thread; needs an
-    ``rlds.EpisodeDataset``); the batches are the same either way. ``num_epochs``: None
-    iterates forever. ``iter(loader)`` starts at the loader's position and advances it as
-    batches are taken; use one iterator at a time.
+    a background thread builds ahead (0: build in the caller's thread). ``decode_threads``:
+    threads that decode episodes ahead of use (0: decode in the producer thread); the batches
+    are the same either way. ``block_episodes``: see the module docstring (None: all episodes
+    stay decoded in memory, a full shuffle). ``num_epochs``: None iterates forever.
+    ``num_shards``/``shard_index`` (multi-host: ``jax.process_count()``/``process_index()``):
+    every host walks the same global order in global batches of ``batch_size * num_shards``
+    and takes its own ``batch_size`` slice, so the position (and a checkpoint) is the same on
+    every host.
+    ``iter(loader)`` starts at the loader's position and advances it as batches are taken;
+    one iterator at a time (a new ``iter`` closes the previous one). ``close()`` stops threads.
     """
 
     def __init__(self, dataset, tokenizer: Callable[[Sequence[str]], np.ndarray],
                  stats: Mapping[str, Any], batch_size: int, chunk: int = CHUNK, seed: int = 0,
                  shuffle: bool = True, drop_remainder: bool = True,
                  block_episodes: int | None = 16, prefetch: int = 2,
-                 num_epochs: int | None = None, decode_workers: int = 0):
+                 num_epochs: int | None = None, decode_threads: int = 0,
+                 num_shards: int = 1, shard_index: int = 0):
         if batch_size < 1 or chunk < 1:
             raise ValueError(f"batch_size ({batch_size}) and chunk ({chunk}) must be >= 1")
+        if not 0 <= shard_index < num_shards:
+            raise ValueError(f"shard_index {shard_index} must be in 0..num_shards-1 "
+                             f"(num_shards={num_shards}); pass jax.process_index(), "
+                             f"jax.process_count()")
+        if num_shards > 1 and not drop_remainder:
+            raise ValueError("num_shards > 1 needs drop_remainder=True (every host must get "
+                             "a full batch)")
+        self.num_shards, self.shard_index = int(num_shards), int(shard_index)
         stats_lib.validate_stats(stats)
         self.dataset, self.tokenizer, self.stats = dataset, tokenizer, stats
         self.batch_size, self.chunk, self.seed = int(batch_size), int(chunk), int(seed)
@@ -164,26 +178,23 @@ class WindowLoader:
         self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
         num = len(self.episode_lengths)
         self._cache_size = num if block_episodes is None else min(num, 2 * max(1, block_episodes))
-        if decode_workers and not (hasattr(dataset, "path") and hasattr(dataset, "split")):
-            raise ValueError("decode_workers > 0 needs a dataset from rlds.load_dataset (worker "
-                             "processes reopen it by path); use decode_workers=0 for in-memory "
-                             "episodes")
-        self.decode_workers = int(decode_workers)
-        self._decoder: InlineDecoder | ProcessDecoder | None = None
+        self.decode_threads = int(decode_threads)
+        self._decoder: InlineDecoder | ThreadDecoder | None = None
 
     def __len__(self) -> int:
         """Batches per epoch."""
-        full, rest = divmod(self.num_windows, self.batch_size)
+        full, rest = divmod(self.num_windows, self.batch_size * self.num_shards)
         return full + (0 if self.drop_remainder or not rest else 1)
 
     def state_dict(self) -> dict[str, int]:
         """The position after the last batch taken: {'epoch', 'index', ...checks}."""
         return {"epoch": self._epoch, "index": self._index, "seed": self.seed,
-                "batch_size": self.batch_size, "num_windows": self.num_windows}
+                "batch_size": self.batch_size, "num_shards": self.num_shards,
+                "num_windows": self.num_windows}
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
         """Resumes at ``state`` (from ``state_dict``); call before ``iter``."""
-        for key in ("seed", "batch_size", "num_windows"):
+        for key in ("seed", "batch_size", "num_shards", "num_windows"):
             if key in state and int(state[key]) != getattr(self, key):
                 raise ValueError(f"loader state has {key}={state[key]} but this loader has "
                                  f"{getattr(self, key)}; resume with the same dataset and config")
@@ -209,12 +220,15 @@ class WindowLoader:
         while self.num_epochs is None or epoch < self.num_epochs:
             eps, ts = epoch_order(self.episode_lengths, epoch, self.seed, self.shuffle,
                                   self.block_episodes)
-            end = len(self) * self.batch_size if self.drop_remainder else self.num_windows
+            step = self.batch_size * self.num_shards  # one global batch, all hosts
+            end = len(self) * step if self.drop_remainder else self.num_windows
             self._decoder.plan(first_use_order(eps[index:end]), skip=self._cache.__contains__)
-            for start in range(index, end, self.batch_size):
-                stop = min(start + self.batch_size, end)
+            for start in range(index, end, step):
+                stop = min(start + step, end)
+                mine = slice(start + self.shard_index * self.batch_size,
+                             min(start + (self.shard_index + 1) * self.batch_size, stop))
                 samples = [window_at(self._episode(int(e)), int(t), self.chunk)
-                           for e, t in zip(eps[start:stop], ts[start:stop])]
+                           for e, t in zip(eps[mine], ts[mine])]
                 yield collate(samples), ((epoch, stop) if stop < end else (epoch + 1, 0))
             epoch, index = epoch + 1, 0
 
@@ -223,9 +237,8 @@ class WindowLoader:
         if self._active is not None:
             self._active.close()
         if self._decoder is None:
-            self._decoder = (ProcessDecoder(self.dataset.path, self.dataset.split,
-                                            self.decode_workers)
-                             if self.decode_workers else InlineDecoder(self.dataset))
+            self._decoder = (ThreadDecoder(self.dataset, self.decode_threads)
+                             if self.decode_threads else InlineDecoder(self.dataset))
         self._active = LoaderIterator(self, self._batches(self._epoch, self._index),
                                       self.prefetch)
         return self._active

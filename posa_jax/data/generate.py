@@ -1,0 +1,159 @@
+"""Batched demo generation: the scripted expert on the paper's protocol, in MJX.
+
+    python -m posa_jax.data.generate --config configs/sim_grasp_world.py \\
+        --config.generate.data_dir=/tmp/posa_data --config.generate.num_episodes=16
+
+The config needs a ``sim`` section (``posa_jax.sim.defaults.sim_config()``) and a ``generate``
+section (see ``configs/sim_grasp_world.py``). Tasks follow the protocol (``scene.protocol``):
+for each object, 25 grid cells x ``demos_per_cell`` demos, seeds consecutive from
+``first_seed`` inside the training seed range. Batches of ``batch_size`` envs run through one
+compiled rollout (lax.scan over steps, vmap over envs); failed demos are dropped. Each kept
+episode is cut at the step its success is reached and returned as a dict of numpy arrays
+(keys in ``episode_from_rollout``); ``save_episodes`` hands them to
+``posa_jax.data.rlds.write_episodes`` (or writes one .npz per episode if that is missing).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from posa_jax.sim import expert as expert_lib, objects, scene as scene_lib
+from posa_jax.sim.env import GraspEnv
+
+
+def tasks_from_config(gc, objects_list) -> list[tuple[str, int, int]]:
+    """[(object, cell, seed)] of the protocol, truncated to gc.num_episodes if > 0."""
+    tasks = scene_lib.protocol(objects_list, int(gc.demos_per_cell), int(gc.first_seed))
+    if int(gc.num_episodes) > 0:
+        tasks = tasks[: int(gc.num_episodes)]
+    scene_lib.check_seeds([t[2] for t in tasks], "train")
+    return tasks
+
+
+def make_batch_fn(env: GraspEnv, prior: scene_lib.ScenePrior, num_steps: int):
+    """jit fn(seeds [B] int, targets [B] int, cells [B] int) -> (final EnvState, traj)."""
+    rollout = expert_lib.make_rollout(env, expert_lib.Expert(env), num_steps, with_obs=True)
+
+    def run(seeds, targets, cells):
+        keys = jax.vmap(scene_lib.seed_key)(seeds)
+        scenes = jax.vmap(lambda k, t, c: scene_lib.sample(k, prior, t, c))(keys, targets, cells)
+        k_env = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+        k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+        return rollout(k_env, k_exp, scenes)
+
+    return jax.jit(run)
+
+
+def episode_from_rollout(traj: dict, b: int, name: str, condition: str, seed: int,
+                         cell: int) -> dict | None:
+    """Episode b of a host-side traj ([T, B, ...] numpy), cut at success; None if it failed.
+
+    Keys: head_image, wrist_image uint8 [T,H,W,3]; state f32 [T,17]; ee_pos f32 [T,3];
+    gripper_closed bool [T]; cam_K f32 [T,2,3,3]; cam_pose f32 [T,2,4,4]; action f32 [T,17];
+    reward f32 [T] (1 at the last step); is_first, is_last, is_terminal bool [T];
+    language_instruction str; episode_metadata dict(object, condition, seed, grid_cell).
+    """
+    succ = traj["success"][:, b]
+    if not succ.any() or traj["failed"][:, b].any():
+        return None
+    T = int(np.argmax(succ)) + 1
+    obs = traj["obs"]
+    ep = {k: np.asarray(obs[k][:T, b]) for k in
+          ("head_image", "wrist_image", "state", "ee_pos", "gripper_closed", "cam_K",
+           "cam_pose")}
+    ep["action"] = np.asarray(traj["action"][:T, b], np.float32)
+    ep["reward"] = np.zeros(T, np.float32)
+    ep["reward"][-1] = 1.0
+    ep["is_first"] = np.arange(T) == 0
+    ep["is_last"] = np.arange(T) == T - 1
+    ep["is_terminal"] = ep["is_last"].copy()
+    ep["language_instruction"] = objects.instruction(name)
+    ep["episode_metadata"] = dict(object=name, condition=condition, seed=int(seed),
+                                  grid_cell=int(cell))
+    return ep
+
+
+def generate(config, progress: bool = True) -> tuple[list[dict], dict]:
+    """Runs the protocol; returns (kept episodes, summary dict)."""
+    from tqdm import tqdm
+    sc, gc = config.sim, config.generate
+    env = GraspEnv(sc)
+    prior = scene_lib.make_prior(str(sc.condition), num_slots=int(sc.num_slots),
+                                 disk_radius=float(sc.disk_radius))
+    names = list(gc.get("objects") or sc.get("objects") or ())
+    names = names or [objects.NAMES[i] for i in prior.targets]
+    tasks = tasks_from_config(gc, names)
+    B = int(gc.batch_size)
+    run = make_batch_fn(env, prior, int(sc.episode_length))
+    episodes, steps, t0, t_compile = [], 0, time.time(), None
+    bar = tqdm(total=len(tasks), desc="demos", disable=not progress)
+    for start in range(0, len(tasks), B):
+        chunk = tasks[start:start + B]
+        pad = chunk + [chunk[-1]] * (B - len(chunk))  # fixed batch: one compile
+        seeds = jnp.asarray([t[2] for t in pad], jnp.int32)
+        targets = jnp.asarray([objects.index_of(t[0]) for t in pad], jnp.int32)
+        cells = jnp.asarray([t[1] for t in pad], jnp.int32)
+        _, traj = run(seeds, targets, cells)
+        traj = jax.tree_util.tree_map(np.asarray, traj)
+        if t_compile is None:
+            t_compile = time.time() - t0
+        for b, (name, cell, seed) in enumerate(chunk):
+            ep = episode_from_rollout(traj, b, name, str(sc.condition), seed, cell)
+            if ep is not None:
+                episodes.append(ep)
+                steps += len(ep["action"])
+        bar.update(len(chunk))
+        bar.set_postfix(kept=len(episodes))
+    bar.close()
+    wall = time.time() - t0
+    summary = dict(attempted=len(tasks), successes=len(episodes),
+                   success_rate=len(episodes) / max(len(tasks), 1), steps=steps,
+                   mean_steps=steps / max(len(episodes), 1), seconds=wall,
+                   first_batch_seconds=t_compile,
+                   demos_per_minute=60.0 * len(episodes) / max(wall, 1e-9))
+    return episodes, summary
+
+
+def save_episodes(episodes: list[dict], data_dir: str, name: str, overwrite: bool = False) -> str:
+    """Hands episodes to the RLDS writer; falls back to one .npz per episode."""
+    try:
+        from posa_jax.data import rlds
+    except ImportError:
+        rlds = None
+    if rlds is not None and hasattr(rlds, "write_episodes"):
+        return rlds.write_episodes(episodes, data_dir, name=name, overwrite=overwrite)
+    out = os.path.join(data_dir, name)
+    os.makedirs(out, exist_ok=True)
+    for i, ep in enumerate(episodes):
+        meta = ep["episode_metadata"]
+        arrays = {k: v for k, v in ep.items() if k not in ("episode_metadata",)}
+        np.savez_compressed(os.path.join(out, f"episode_{i:06d}.npz"), **arrays,
+                            **{f"meta_{k}": v for k, v in meta.items()})
+    return out
+
+
+def main(argv):
+    del argv
+    from absl import flags
+    config = flags.FLAGS.config
+    episodes, summary = generate(config)
+    print("summary: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                                 for k, v in summary.items()))
+    gc = config.generate
+    if gc.get("data_dir") and episodes:
+        path = save_episodes(episodes, str(gc.data_dir), str(gc.name),
+                             bool(gc.get("overwrite", False)))
+        print(f"wrote {len(episodes)} episodes to {path}")
+
+
+if __name__ == "__main__":
+    import posa_jax  # noqa: F401  (XLA CPU flag before the backend starts)
+    from absl import app
+    from ml_collections import config_flags
+    config_flags.DEFINE_config_file("config", None, "config file with sim and generate sections")
+    app.run(main)
