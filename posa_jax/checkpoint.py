@@ -29,7 +29,7 @@ import orbax.checkpoint as ocp
 ARCH_SECTIONS = ("model",)
 
 
-def _write_json(path: str, obj: Any) -> None:
+def write_json(path: str, obj: Any) -> None:
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=2, sort_keys=True)
@@ -72,8 +72,8 @@ def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict
     cfg_path = os.path.join(workdir, "config.json")
     if os.path.exists(cfg_path):
         check_same_architecture(read_json(cfg_path), config, workdir)
-    _write_json(cfg_path, config_to_dict(config))
-    _write_json(os.path.join(workdir, "norm_stats.json"), stats)
+    write_json(cfg_path, config_to_dict(config))
+    write_json(os.path.join(workdir, "norm_stats.json"), stats)
 
 
 class RunCheckpoints:

@@ -160,7 +160,10 @@ def train(config, workdir: str, progress: bool = True) -> dict:
         from tqdm import tqdm
         bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
     last_good = start if start else None
-    t0, seen, history = time.time(), 0, []
+    t0, seen, stopped_at = time.time(), 0, None
+    history_path = os.path.join(workdir, "train_history.json")
+    history = ckpt_lib.read_json(history_path) if start and os.path.exists(history_path) else []
+    history = [h for h in history if h["step"] <= start]
     pending = None  # metrics of the previous step, read one step late to keep the device busy
     try:
         for step in range(start, total):
@@ -172,11 +175,13 @@ def train(config, workdir: str, progress: bool = True) -> dict:
             pending = (step, metrics)
             seen += 1
             done = step + 1
-            if done % config.train.checkpoint_every == 0 or done == total:
+            out_of_time = 0 < config.train.max_seconds < time.time() - t0
+            if done % config.train.checkpoint_every == 0 or done == total or out_of_time:
                 _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
                 pending = None
                 ckpts.save(done, state, position, {"step": done, "time": time.time()})
                 last_good = done
+                ckpt_lib.write_json(history_path, history)
                 if val_loader is not None and (done % config.train.val_every == 0
                                                or done == total):
                     vl = evaluate_loss(eval_fn, state, val_loader, data_sh,
@@ -185,6 +190,12 @@ def train(config, workdir: str, progress: bool = True) -> dict:
                     history.append({"step": done, "val_loss": vl})
                     if math.isfinite(vl):
                         ckpts.save_best(done, state.params, vl)
+                if out_of_time:
+                    stopped_at = done
+                    print(f"[train] time budget of {config.train.max_seconds} s used; stopped at "
+                          f"step {done} (run the same command again to continue)",
+                          file=sys.stderr)
+                    break
         if pending is not None:
             _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
     finally:
@@ -195,11 +206,11 @@ def train(config, workdir: str, progress: bool = True) -> dict:
             bar.close()
     export = ckpt_lib.export_params(workdir, jax.device_get(state.params)) \
         if jax.process_index() == 0 else None
-    summary = dict(workdir=os.path.abspath(workdir), steps=total, resumed_from=start,
+    summary = dict(workdir=os.path.abspath(workdir), steps=stopped_at or total,
+                   finished=stopped_at is None, resumed_from=start,
                    export=export, devices=n_dev, seconds=time.time() - t0,
                    last=history[-1] if history else None)
-    with open(os.path.join(workdir, "train_history.json"), "w") as f:
-        json.dump(history, f)
+    ckpt_lib.write_json(history_path, history)
     return summary
 
 

@@ -135,9 +135,13 @@ def test_data_parallel_on_4_fake_devices_then_resume_on_1(tmp_path, data_dir):
     assert four.returncode == 0, four.stderr[-3000:]
     assert '"devices": 4' in four.stdout
     assert sorted(p.name for p in (work / "checkpoints").iterdir()) == ["10"]
+    # ... and a time budget stops it early with a checkpoint (one training across several
+    # device calls): the first step after resuming already exceeds 1 ms.
     one = run(cli(work, data_dir, "--config.train.num_steps=12",
-                  "--config.train.checkpoint_every=12"))
+                  "--config.train.checkpoint_every=12", "--config.train.max_seconds=0.001"))
     assert one.returncode == 0, one.stderr[-3000:]
     assert "resumed" in one.stderr and '"devices": 1' in one.stdout
+    assert "stopped at step 11" in one.stderr and '"finished": false' in one.stdout
+    assert (work / "checkpoints" / "11").is_dir()
     bad = run(cli(tmp_path / "odd", data_dir, "--config.train.batch_size=6"), env=env)
     assert bad.returncode != 0 and "not divisible by the 4 devices" in bad.stderr
