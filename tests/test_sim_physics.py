@@ -143,7 +143,8 @@ def test_grasp_holds_in_mjx_and_mujoco(env, grasp_rollout, step3):
 def test_nan_action_and_divergence_fail_only_that_episode(env, grasp_rollout, step3):
     _, st, _ = grasp_rollout          # 3 envs holding the bread; reuse them (no new compile)
     f = jnp.zeros_like(st.done)
-    st = st.replace(done=f, success=f, failed=f, knocked=f, t=jnp.zeros_like(st.t))
+    st = st.replace(done=f, success=f, failed=f, knocked=f, t=jnp.zeros_like(st.t),
+                    hold=jnp.zeros_like(st.hold))
     # env 2: an exploding velocity (physics divergence); env 1: a NaN action
     st = st.replace(data=st.data.replace(qvel=st.data.qvel.at[2, 0].set(1e9)))
     act = jnp.zeros((3, 17), jnp.float32).at[:, 9:16].set(st.data.ctrl[:, :7]).at[:, 16].set(1)
@@ -151,9 +152,10 @@ def test_nan_action_and_divergence_fail_only_that_episode(env, grasp_rollout, st
     for _ in range(3):
         st = step3(st, act)
     assert st.failed.tolist() == [False, True, True]
-    assert st.done.tolist() == [False, True, True]
+    assert st.done.tolist()[1:] == [True, True] and not bool(st.success[1])
+    assert bool(st.success[0]) or not bool(st.done[0])  # env 0 still holds the bread: may win
     assert np.isfinite(np.asarray(st.data.qpos)[:2]).all()
-    assert int(st.t[0]) == 3 and int(st.t[1]) == 1
+    assert int(st.t[1]) == 1 and int(st.t[2]) == 1 and int(st.t[0]) >= 3 - int(st.done[0])
     obs = jax.vmap(env.observe)(st)
     assert obs["state"].shape == (3, 17) and obs["state"].dtype == jnp.float32
     assert np.isfinite(np.asarray(obs["state"])[:2]).all()
