@@ -18,6 +18,7 @@ def get_config():
     c = base_config()
     c.sim = sim_config()
     c.sim.image_size = 96
+    c.sim.num_slots = 7            # the "distractors" condition places 6 distractors
     g = c.generate = ml_collections.ConfigDict()
     g.objects = objects.TRAIN_NAMES
     g.demos_per_cell = 8
