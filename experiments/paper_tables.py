@@ -1,0 +1,198 @@
+"""The paper's tables 1, 3, 4 and 5, reproduced in the simulated grasp world.
+
+    python experiments/paper_tables.py table1 --quick        # CPU, a few minutes
+    python experiments/paper_tables.py table1                # one GPU, configs/sim_grasp.py
+    python experiments/paper_tables.py all [--budget 540] [--runs runs/experiments]
+
+Tables (rows are policy variants, each a set of config overrides, see ``VARIANTS``):
+  table1  PosA vs the uniform-perception baseline (refine "none", no anchor loss) vs a plain
+          flow-matching policy without the DINOv2 refine (CLIP tokens, refine "none", no anchor
+          loss), all on the same dataset, over the five evaluation conditions.
+  table3  efficiency of the table-1 policies: training time to the config's step count,
+          inference ms per call and per action, action steps per successful task (basic),
+          total time per task.
+  table4  ablations: full, no anchor loss, no contrastive loss, no end-effector branch.
+  table5  data efficiency: PosA trained on 50 / 100 / 200 demos per object. Decision: subsets
+          of ONE generated dataset (not separate generations), written as their own RLDS
+          datasets ``<name>_n<k>`` beside it; an object's first k demos are taken spread over
+          the 25 grid cells (k / 25 per cell), so the subsets are nested and keep the
+          protocol's layout. Train and val episodes are pooled before subsetting and split
+          90/10 again; the largest subset is the full dataset and reuses the table-1 run.
+
+Workdirs are shared between tables (``posa`` is table 1's PosA, table 4's full model and table
+5's 200). Every call is resumable: finished trainings and evaluated cells are skipped; when the
+``--budget`` (seconds, default 540 on GPU, unlimited with --quick) runs out, the running
+training checkpoints and the script exits with status 3: run the same command again (an
+evaluation starts only with ``--eval-reserve`` seconds left; if one variant's evaluation alone
+outlasts a call, ``--eval-group 1`` evaluates and saves one condition at a time). Data is
+generated once per dataset (``config.data.dir``), and reused. Outputs:
+``experiments/results/<table>/`` (``--quick``: ``experiments/results/quick/<table>/``),
+``<table>.json`` and ``<table>.md`` (``--out`` elsewhere, e.g. a folder that comes back from
+the GPU machine; ``--mirror DIR`` copies the small run records, markers and evaluated cells,
+there too: copied back into ``--runs`` they let a fresh machine skip the finished work);
+every success cell carries its trial count and 95% Wilson
+interval, and ``*`` marks a difference from the first row whose intervals do not overlap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import runs  # noqa: E402  (sets up the import path and the XLA flag)
+import tables  # noqa: E402
+
+from posa_jax.sim import scene as scene_lib  # noqa: E402
+
+ALL_CONDITIONS = list(scene_lib.CONDITIONS)
+NO_ANCHOR = {"loss.use_anchor_loss": False}
+VARIANTS = {
+    "table1": {"posa": {},
+               "uniform": {"model.refine": "none", **NO_ANCHOR},
+               "plain_flow": {"model.vision_backbone": "clip", "model.refine": "none",
+                              **NO_ANCHOR}},
+    "table4": {"posa": {}, "no_anchor_loss": dict(NO_ANCHOR),
+               "no_contrastive": {"loss.use_contrastive": False},
+               "no_end_branch": {"loss.use_end_branch": False}},
+}
+VARIANTS["table3"] = VARIANTS["table1"]
+LABELS = {"posa": "PosA (ours)", "uniform": "uniform perception", "plain_flow":
+          "plain flow (CLIP, no refine)", "no_anchor_loss": "w/o anchor loss",
+          "no_contrastive": "w/o contrastive loss", "no_end_branch": "w/o end-effector branch"}
+DEFAULT_CONDITIONS = {"table1": ALL_CONDITIONS, "table3": ["basic"], "table4": ALL_CONDITIONS,
+                      "table5": ["basic"]}
+DATA_SIZES = (50, 100, 200)
+QUICK_DATA_SIZES = (6, 12, 25)   # the quickstart dataset has one demo per cell
+EXIT_CALL_AGAIN = 3
+
+
+def _run(cfg, variants, args, budget, configs=None):
+    return runs.run_variants(cfg, variants, args.runs, args.conditions, budget,
+                             args.eval_reserve, configs, args.eval_group)
+
+
+def table1(cfg, args, budget):
+    res, _ = _run(cfg, VARIANTS["table1"], args, budget)
+    md = tables.success_table(res, title="Table 1 (sim): success rate by condition",
+                              labels=LABELS)
+    return res, md
+
+
+def table4(cfg, args, budget):
+    res, _ = _run(cfg, VARIANTS["table4"], args, budget)
+    md = tables.success_table(res, title="Table 4 (sim): ablations", labels=LABELS)
+    return res, md
+
+
+def table3(cfg, args, budget):
+    res, markers = _run(cfg, VARIANTS["table3"], args, budget)
+    train = {n: dict(seconds=m.get("seconds"), steps=m.get("num_steps"),
+                     steps_per_s=m.get("steps_per_s")) for n, m in markers.items()}
+    cond = args.conditions[0]
+    rows = tables.efficiency_rows(res, train, cond, float(cfg.sim.control_dt),
+                                  int(cfg.eval.replan_every))
+    md = tables.efficiency_table({LABELS.get(k, k): v for k, v in rows.items()},
+                                 title="Table 3 (sim): efficiency", condition=cond)
+    return dict(res, efficiency=rows), md
+
+
+def table5(cfg, args, budget):
+    runs.ensure_dataset(cfg)
+    sizes = QUICK_DATA_SIZES if args.quick else DATA_SIZES
+    variants, configs, rows, counts = {}, {}, {}, {}
+    for n in sizes:
+        name, counts[n] = runs.subset_dataset(str(cfg.data.dir), str(cfg.data.name), n)
+        work = "posa" if name == str(cfg.data.name) else f"posa_n{n}"
+        variants[work] = {}
+        configs[work] = runs.with_overrides(cfg, {"data.name": name})
+        rows[f"{n} demos per object"] = work
+    res, _ = _run(cfg, variants, args, budget, configs)
+    by_rows = dict(res, policies={r: res["policies"][w] for r, w in rows.items()},
+                   demos_per_object={str(n): c for n, c in counts.items()}, workdirs=rows)
+    # the most data is the reference row of the significance marks
+    order = dict(reversed(list(by_rows["policies"].items())))
+    md = tables.success_table(dict(by_rows, policies=order),
+                              title="Table 5 (sim): PosA by demos per object", average=False)
+    md += "\nDemos per object actually kept (failed demos are dropped at generation): " + \
+        "; ".join(f"{n}: {c}" for n, c in counts.items()) + "\n"
+    return by_rows, md
+
+
+BUILDERS = {"table1": table1, "table3": table3, "table4": table4, "table5": table5}
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("table", choices=[*BUILDERS, "all"])
+    ap.add_argument("--quick", action="store_true", help="CPU-sized: quickstart config")
+    ap.add_argument("--runs", default=None, help="workdirs (default runs/experiments[_quick])")
+    ap.add_argument("--out", default=None, help="output dir (default experiments/results/...)")
+    ap.add_argument("--budget", type=float, default=None,
+                    help="seconds for this call (0 = unlimited; default 540, --quick 0)")
+    ap.add_argument("--eval-reserve", type=float, default=None,
+                    help="start an evaluation only with this many seconds left (default 180)")
+    ap.add_argument("--eval-group", type=int, default=0,
+                    help="conditions per evaluate call (0 = all in one; 1 if a call times out)")
+    ap.add_argument("--conditions", default=None, help="comma-separated (default per table)")
+    ap.add_argument("--trials", type=int, default=None, help="episodes per object per cell")
+    ap.add_argument("--steps", type=int, default=None, help="training steps per variant")
+    ap.add_argument("--data-dir", default=None, help="dataset folder (config.data.dir)")
+    ap.add_argument("--mirror", default=None,
+                    help="also copy the small run records here at the end of the call")
+    return ap.parse_args(argv)
+
+
+def build_config(args):
+    extra = {}
+    if args.trials:
+        extra["eval.trials"] = args.trials
+    if args.steps:
+        extra.update({"train.num_steps": args.steps, "optim.total_steps": args.steps})
+    if args.data_dir:
+        extra["data.dir"] = args.data_dir
+    return runs.experiment_config(args.quick, extra)
+
+
+def run_table(table: str, args, cfg, budget) -> tuple[str, str]:
+    targs = argparse.Namespace(**vars(args))
+    targs.conditions = (args.conditions.split(",") if args.conditions
+                        else DEFAULT_CONDITIONS[table])
+    runs.ensure_dataset(cfg)
+    payload, md = BUILDERS[table](cfg, targs, budget)
+    payload.setdefault("meta", {})["mode"] = "quick" if args.quick else "gpu"
+    root = args.out or os.path.join(runs.HERE, "results", *(["quick"] if args.quick else []))
+    return tables.write_outputs(os.path.join(root, table), table, payload, md)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    args.runs = args.runs or runs.default_runs_dir(args.quick)
+    if args.budget is None:
+        args.budget = 0.0 if args.quick else 540.0
+    if args.eval_reserve is None:
+        args.eval_reserve = 0.0 if args.quick else 180.0
+    budget = runs.Budget(args.budget)
+    cfg = build_config(args)
+    todo = list(BUILDERS) if args.table == "all" else [args.table]
+    try:
+        for t in todo:
+            jp, mp = run_table(t, args, cfg, budget)
+            print(open(mp).read())
+            print(f"[{t}] wrote {jp} and {mp}", flush=True)
+    except runs.OutOfTime as stop:
+        print(f"[paper_tables] stopped: {stop}", flush=True)
+        return EXIT_CALL_AGAIN
+    finally:
+        if args.mirror:
+            n = runs.mirror_records(args.runs, args.mirror)
+            print(f"[paper_tables] mirrored {n} record files to {args.mirror}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    from absl import logging
+    logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+    sys.exit(main())

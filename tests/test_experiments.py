@@ -1,0 +1,157 @@
+"""The experiment scripts' pure parts: the significance rule on closed-form cases, the table
+writers on a hand-made results dict, the data-subset order and the resumable bookkeeping (no
+training, no evaluation)."""
+
+import json
+import math
+
+import pytest
+
+from experiments import runs, tables
+from posa_jax.evaluate import wilson
+
+
+def cell(k, n, steps=None, ms=None):
+    return dict(trials=n, successes=k, success_rate=k / n, ci95=list(wilson(k, n)),
+                steps_to_success=steps, inference_ms_per_call=ms,
+                inference_ms_per_action=None if ms is None else ms / 10)
+
+
+def test_intervals_overlap_closed_form():
+    assert tables.intervals_overlap([0.1, 0.3], [0.2, 0.5])
+    assert tables.intervals_overlap([0.1, 0.3], [0.3, 0.5])      # touching counts as overlap
+    assert not tables.intervals_overlap([0.1, 0.3], [0.31, 0.5])
+    assert tables.intervals_overlap([0.0, 1.0], [0.4, 0.45])     # containment
+    assert tables.significant([0.6, 0.8], [0.1, 0.3])
+    assert not tables.significant([0.2, 0.4], [0.35, 0.6])
+    with pytest.raises(ValueError, match="malformed"):
+        tables.intervals_overlap([0.5, 0.2], [0.1, 0.3])
+
+
+def test_significance_with_wilson_intervals():
+    # 90/100 vs 50/100: Wilson intervals [0.83, 0.94] and [0.40, 0.60] do not overlap
+    assert tables.significant(wilson(90, 100), wilson(50, 100))
+    # 6/10 vs 4/10: far too few trials to tell apart
+    assert not tables.significant(wilson(6, 10), wilson(4, 10))
+    # the same rates with 1000 trials each are distinguishable
+    assert tables.significant(wilson(600, 1000), wilson(400, 1000))
+
+
+def test_pooled_average():
+    p = tables.pooled([cell(3, 10), cell(7, 10)])
+    assert (p["trials"], p["successes"], p["success_rate"]) == (20, 10, 0.5)
+    assert p["ci95"] == pytest.approx(list(wilson(10, 20)))
+
+
+def results():
+    return dict(meta=dict(conditions=["basic", "unseen_lighting"]), policies={
+        "posa": {"basic": cell(90, 100, 52.0, 4.0), "unseen_lighting": cell(60, 100, 60.0, 4.0)},
+        "uniform": {"basic": cell(50, 100, 70.5, 3.0), "unseen_lighting": cell(55, 100)}})
+
+
+def test_success_table_marks_and_counts():
+    md = tables.success_table(results(), title="T1", labels={"posa": "PosA"})
+    lines = md.splitlines()
+    assert lines[0] == "### T1"
+    assert lines[2] == "| Policy | basic | unseen lighting | Average |"
+    posa, uni = lines[4], lines[5]
+    assert posa.startswith("| PosA | 90.0 [83, 94] (n=100) |") and "*" not in posa
+    # basic differs (no overlap), lighting does not; the pooled averages 75% vs 52.5% of 200 do
+    assert "| 50.0 [40, 60] (n=100)* |" in uni
+    assert "55.0 [45, 64] (n=100) |" in uni
+    assert uni.endswith("52.5 [46, 59] (n=200)* |")
+    assert "95% Wilson interval" in md
+
+
+def test_success_table_missing_cells_and_no_average():
+    res = results()
+    del res["policies"]["uniform"]["unseen_lighting"]
+    md = tables.success_table(res, average=False)
+    assert "| uniform | 50.0 [40, 60] (n=100)* | - |" in md
+    assert "Average" not in md.splitlines()[0]
+
+
+def test_efficiency_rows_and_table():
+    train = {"posa": dict(seconds=3600.0, steps=20000, steps_per_s=6.0)}
+    rows = tables.efficiency_rows(results(), train, "basic", control_dt=0.05, replan_every=10)
+    r = rows["posa"]
+    # 52 steps -> 6 policy calls of 4 ms: 52 * 0.05 + 6 * 0.004 s
+    assert r["total_s"] == pytest.approx(2.6 + 0.024)
+    assert (r["ms_per_call"], r["ms_per_action"], r["train_seconds"]) == (4.0, 0.4, 3600.0)
+    assert rows["uniform"]["train_seconds"] is None
+    assert rows["uniform"]["total_s"] == pytest.approx(70.5 * 0.05 + 8 * 0.003)
+    md = tables.efficiency_table(rows, title="T3")
+    assert "| posa | 3600 | 20000 | 6.0 | 4.00 | 0.400 | 52.0 | 2.62 | 90/100 |" in md
+    assert "| uniform | - | - | - |" in md
+
+
+def test_write_outputs(tmp_path):
+    jp, mp = tables.write_outputs(str(tmp_path / "t1"), "table1", results(), "| x |\n")
+    assert json.load(open(jp))["policies"]["posa"]["basic"]["trials"] == 100
+    assert open(mp).read() == "| x |\n"
+
+
+def test_balanced_order_spreads_over_cells():
+    meta = [dict(object=o, grid_cell=c, seed=s) for s, (o, c) in enumerate(
+        [(o, c) for o in ("bread", "carrot") for c in range(3) for _ in range(2)])]
+    order = runs.balanced_order(meta)
+    first3 = [meta[i]["grid_cell"] for i in order["bread"][:3]]
+    assert first3 == [0, 1, 2]                      # one demo of every cell first
+    assert sorted(order["bread"]) == list(range(6))
+    assert all(meta[i]["object"] == "carrot" for i in order["carrot"])
+
+
+def test_overrides_identity_and_budget(tmp_path):
+    import ml_collections
+    cfg = ml_collections.ConfigDict(dict(model=dict(refine="union"), loss=dict(use=True),
+                                         train=dict(num_steps=10), data=dict(dir="d", name="n")))
+    out = runs.with_overrides(cfg, {"model.refine": "none", "loss.use": False})
+    assert (out.model.refine, out.loss.use, cfg.model.refine) == ("none", False, "union")
+    with pytest.raises(KeyError, match="model.nope"):
+        runs.with_overrides(cfg, {"model.nope": 1})
+    ident = runs.run_identity(out, {"model.refine": "none"})
+    runs.write_marker(str(tmp_path), dict(ident, finished=True))
+    runs.check_identity(runs.read_marker(str(tmp_path)), ident, str(tmp_path))
+    with pytest.raises(ValueError, match="another --runs"):
+        runs.check_identity(runs.read_marker(str(tmp_path)), runs.run_identity(cfg, {}), "w")
+    assert math.isinf(runs.Budget(0).left())
+    with pytest.raises(runs.OutOfTime, match="run the same command again"):
+        runs.Budget(1e-9).require(10, "training x")
+
+
+def test_cells_on_disk_are_reused(tmp_path):
+    work = tmp_path / "posa"
+    p = runs.cell_path(str(work), "basic", 2)
+    (work / "eval").mkdir(parents=True)
+    json.dump(cell(1, 4), open(p, "w"))
+    got = runs.evaluate_variant(None, str(work), ["basic"], 2, runs.Budget(1e-9), reserve=1e9)
+    assert got["basic"]["successes"] == 1          # nothing evaluated, no budget needed
+
+
+def test_mirror_records(tmp_path):
+    src = tmp_path / "runs" / "posa"
+    (src / "eval").mkdir(parents=True)
+    (src / "checkpoints").mkdir()
+    for f in ("experiment.json", "train_history.json", "eval/basic_t2.json",
+              "checkpoints/big.bin"):
+        (src / f).write_text("{}")
+    n = runs.mirror_records(str(tmp_path / "runs"), str(tmp_path / "copy"))
+    assert n == 3
+    assert (tmp_path / "copy" / "posa" / "eval" / "basic_t2.json").is_file()
+    assert not (tmp_path / "copy" / "posa" / "checkpoints").exists()
+
+
+def test_figure_helpers():
+    import numpy as np
+    from experiments import figures
+    # memory: time token, 2 cameras x 2x2 visual tokens, text, state
+    w = np.array([0.1, 0.1, 0.0, 0.0, 0.2, 0.05, 0.05, 0.1, 0.2, 0.1, 0.1])
+    got = figures.visual_attention(w, 2, (2, 2))
+    assert got["maps"].shape == (2, 2, 2)
+    assert got["maps"][0, 1, 1] == 0.2 and got["maps"][1, 1, 1] == 0.2
+    assert (got["time"], got["other"]) == (0.1, pytest.approx(0.2))
+    assert got["visual_share"] == pytest.approx(0.7)
+    assert figures.first_close([False, False, True, True, False, True]) == 2
+    assert figures.first_close([True, True]) is None   # closed from the start: no close event
+    assert figures.find_sown({"a": {"b": {"cross_attn_weights": (5,)}}},
+                             "cross_attn_weights") == 5
