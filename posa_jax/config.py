@@ -129,7 +129,7 @@ def base_config() -> ml_collections.ConfigDict:
     t.wandb = False
     t.wandb_project = "posa-jax"
     t.distributed = False          # multi-host: jax.distributed.initialize() first
-    t.max_seconds = 0              # > 0: checkpoint and stop after this long (resume later)
+    t.max_seconds = 0.0            # > 0: checkpoint and stop after this long (resume later)
     return c
 
 

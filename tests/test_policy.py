@@ -177,7 +177,11 @@ def test_paper_config_policy_call_cpu():
     config = load_config("paper")
     validate_config(config)
     model = P.build_policy(config, [49406, 15, 49407])
-    params = jax.jit(lambda r: P.init_params(model, r))(jax.random.key(0))
+    # Shapes from the module, values from numpy: skips compiling the 245M-parameter init.
+    shapes = jax.eval_shape(lambda r: P.init_params(model, r), jax.random.key(0))
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda s: jnp.asarray(
+        rng.standard_normal(s.shape, np.float32) * 0.02 + (1.0 if s.ndim == 1 else 0.0)), shapes)
     n = sum(x.size for x in jax.tree.leaves(params))
     assert 200e6 < n < 280e6, n  # CLIP-B/16 (150M) + DINOv2-B (86M) + heads
     obs = dict(images=jnp.zeros((1, 2, 224, 224, 3), jnp.uint8),
