@@ -25,4 +25,6 @@ def get_config():
     g.data_dir = ""                      # empty: generate and report, write nothing
     g.name = "posa_sim_grasp"
     g.overwrite = False
+    g.task = ""                          # a posa_jax.sim.tasks name (box_long, place_side,
+    #                                      carrot_plate): that task's demos instead of grasps
     return c

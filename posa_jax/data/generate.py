@@ -79,9 +79,13 @@ def episode_from_rollout(traj: dict, b: int, name: str, condition: str, seed: in
 
 
 def generate(config, progress: bool = True) -> tuple[list[dict], dict]:
-    """Runs the protocol; returns (kept episodes, summary dict)."""
+    """Runs the protocol; returns (kept episodes, summary dict). ``config.generate.task``
+    naming a task of ``posa_jax.sim.tasks`` generates that task's demos instead."""
     from tqdm import tqdm
     sc, gc = config.sim, config.generate
+    if gc.get("task", ""):
+        from posa_jax.data import generate_tasks
+        return generate_tasks.generate_task(config, str(gc.task), progress)
     env = GraspEnv(sc)
     prior = scene_lib.make_prior(str(sc.condition), num_slots=int(sc.num_slots),
                                  disk_radius=float(sc.disk_radius))

@@ -28,7 +28,9 @@ per side resist the object swinging about the closing axis (box pads would cost 
 contacts, capsule pads give ill-defined points against parallel capsules). MJX computes every
 candidate pair's contacts and hands them all to the solver, touching or not, so the custom
 numeric ``max_geom_pairs`` keeps the nearest 8 pairs per collision group (pad spheres x 5
-slots = 20 pairs per group otherwise); MuJoCo C ignores it.
+slots = 20 pairs per group otherwise); MuJoCo C ignores it. Task worlds (``tasks.py``) may add
+explicit box-box ``<pair>``s between slots (``build_mjcf(box_pairs=...)``: a lid on its box);
+the grasp world has none.
 
 Object slots: every slot has exactly one box and one capsule (capsule-box, capsule-sphere,
 box-sphere, plane-box, plane-capsule are MJX-supported; cylinders and ellipsoids avoided).
@@ -174,10 +176,20 @@ def _slot_xml(k: int) -> str:
     </body>"""
 
 
-def build_mjcf(num_slots: int = DEFAULT_NUM_SLOTS) -> str:
-    """The world's MJCF as a string, with `num_slots` free object bodies (1 target + rest)."""
+def build_mjcf(num_slots: int = DEFAULT_NUM_SLOTS, box_pairs: tuple = ()) -> str:
+    """The world's MJCF as a string, with `num_slots` free object bodies (1 target + rest).
+
+    box_pairs: ((slot a, slot b), ...) explicit box-box contacts between object slots (e.g. a
+    lid resting on its box, ``tasks.py``); default none, as in the grasp world.
+    """
     if not 1 <= int(num_slots) <= 12:
         raise ValueError(f"num_slots must be in [1, 12], got {num_slots}")
+    for a, b in box_pairs:
+        if not (0 <= a < num_slots and 0 <= b < num_slots and a != b):
+            raise ValueError(f"box_pairs entry {(a, b)} must name two slots in [0, {num_slots})")
+    pairs = "".join(f'<pair geom1="obj{a}_box" geom2="obj{b}_box" friction="0.8 0.8 0.02 0.001 '
+                    f'0.001"/>' for a, b in box_pairs)
+    pairs = f"<contact>{pairs}</contact>" if pairs else ""
     slots = "".join(_slot_xml(k) for k in range(int(num_slots)))
     arm_ctrl = "".join(
         f'<position name="a{i + 1}" joint="j{i + 1}" kp="{ARM_KP[i]}" '
@@ -218,6 +230,7 @@ def build_mjcf(num_slots: int = DEFAULT_NUM_SLOTS) -> str:
     <position name="right_grip" joint="right_slide" kp="{GRIP_KP}" ctrlrange="0 {FINGER_MAX}"
               forcerange="-25 25"/>
   </actuator>
+  {pairs}
   <keyframe>
     <key name="home" qpos="{key_q}" ctrl="{key_ctrl}"/>
   </keyframe>
@@ -268,6 +281,6 @@ def model_ids(model: mujoco.MjModel) -> Ids:
 
 
 @functools.lru_cache(maxsize=8)
-def load_model(num_slots: int = DEFAULT_NUM_SLOTS) -> mujoco.MjModel:
-    """Compiled MuJoCo model (cached per slot count). Treat as read-only."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(num_slots))
+def load_model(num_slots: int = DEFAULT_NUM_SLOTS, box_pairs: tuple = ()) -> mujoco.MjModel:
+    """Compiled MuJoCo model (cached per slot count and pairs). Treat as read-only."""
+    return mujoco.MjModel.from_xml_string(build_mjcf(num_slots, tuple(box_pairs)))

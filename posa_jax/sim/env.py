@@ -85,7 +85,8 @@ class GraspEnv:
 
     def __init__(self, config):
         self.cfg = config
-        self.mj_model = assets.load_model(int(config.num_slots))
+        self.box_pairs = tuple(tuple(int(v) for v in p) for p in config.get("box_pairs", ()))
+        self.mj_model = assets.load_model(int(config.num_slots), self.box_pairs)
         self.mjx_model = mjx.put_model(self.mj_model)
         self.ids = assets.model_ids(self.mj_model)
         self.cat = {k: jnp.asarray(v) for k, v in objects.catalog_arrays().items()}
@@ -125,7 +126,8 @@ class GraspEnv:
         mujoco.Renderer. Recompiled from the MJCF with the scene's object parts, so MuJoCo C's
         compile-time bounding volumes (geom_aabb, per-body BVH) match the shapes; patching a
         compiled model's geom_size would leave the BVH stale and lose contacts."""
-        spec = mujoco.MjSpec.from_string(assets.build_mjcf(int(self.cfg.num_slots)))
+        spec = mujoco.MjSpec.from_string(assets.build_mjcf(int(self.cfg.num_slots),
+                                                           self.box_pairs))
         m = self.model_for(scene)
         fields = {f: np.asarray(getattr(m, f), np.float64) for f in (
             "geom_size", "geom_pos", "geom_quat", "geom_rgba", "body_mass", "body_inertia")}

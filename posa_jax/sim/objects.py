@@ -86,8 +86,23 @@ UNSEEN_OBJECTS = (
           mass=0.09, grasp_z=0.018),
 )
 
-CATALOG = TRAIN_OBJECTS + UNSEEN_OBJECTS
+# Props of the long-horizon and spatial tasks (``tasks.py``); never grasp targets of the grasp
+# task. The storage box is a solid block (objects do not collide with each other, so an object
+# "in the box" rests on the table inside its footprint, hidden by it); its lid is a thin plate
+# with a handle bar on top that rests on the box through one explicit contact pair.
+PROP_OBJECTS = (
+    _spec("storage_box", "box", box=(0.085, 0.055, 0.03), box_rgba=(0.55, 0.36, 0.2, 1),
+          mass=0.6, grasp_z=0.03),
+    _spec("lid", "lid", box=(0.088, 0.058, 0.005), box_rgba=(0.72, 0.5, 0.3, 1),
+          cap=(0.009, 0.03), cap_pos=(0, 0, 0.018), cap_axis="x", cap_rgba=(0.2, 0.2, 0.25, 1),
+          mass=0.05, grasp_z=0.023),
+    _spec("plate", "plate", box=(0.07, 0.07, 0.004), box_rgba=(0.95, 0.95, 0.93, 1),
+          mass=0.3, grasp_z=0.004),
+)
+
+CATALOG = TRAIN_OBJECTS + UNSEEN_OBJECTS + PROP_OBJECTS  # props last: grasp ids unchanged
 NAMES = tuple(o.name for o in CATALOG)
+PROP_NAMES = tuple(o.name for o in PROP_OBJECTS)
 TRAIN_NAMES = tuple(o.name for o in TRAIN_OBJECTS)
 UNSEEN_NAMES = tuple(o.name for o in UNSEEN_OBJECTS)
 

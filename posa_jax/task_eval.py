@@ -1,0 +1,155 @@
+"""Stage-wise evaluation of the long-horizon and spatial tasks (paper Table 2 style).
+
+    env = TaskEnv(sim_config(), "box_long")
+    trials = make_trials(env, 100, split="all")          # held-out eval seeds
+    traj = jax.jit(expert_rollout(env, env.cfg.episode_length))(*trials.args)
+    m = stage_metrics(jax.device_get(traj))
+    cell = summarize(env.spec, m)                         # per-stage + overall rates, 95% CIs
+    print(stage_table({"expert": {"box_long": cell}}))
+
+A trajectory here is the grasp evaluation's ([T, B, ...] success / done / failed) plus ``stage``
+[T, B, NS] (latched stage flags) and ``seg`` where an expert records it. A stage's rate counts
+episodes that reached it (stages are ordered: reaching stage s implies all before it); overall
+is the last stage, as in the paper ("counted only when all stages are successfully completed").
+``policy_rollout`` runs a ``posa_jax.policies`` policy on a task env (same contract as
+``posa_jax.evaluate.make_rollout``); the grasp evaluation path is not touched.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from posa_jax.evaluate import wilson
+from posa_jax.sim import expert_multi, scene as scene_lib, tasks
+from posa_jax.sim.task_env import TaskEnv
+
+STAGE_LABELS = {"open_put_down": "Open&Put down", "pick_up": "Pick up", "put_in": "Put in",
+                "at_side": "At side", "pick_end": "Pick (named end)",
+                "place_side": "Place at side"}
+
+
+@dataclasses.dataclass
+class Trials:
+    scenes: object
+    goals: tasks.Goal
+    env_keys: jax.Array
+    expert_keys: jax.Array
+    combos: list
+    instructions: list
+    seeds: np.ndarray
+
+    @property
+    def args(self):
+        return self.env_keys, self.expert_keys, self.scenes, self.goals
+
+
+def task_seeds(task: str, n: int, split: str = "eval", first: int = 0) -> np.ndarray:
+    """Seeds of a task: a block of 10^5 per task inside the split's range (eval: after the
+    grasp conditions' blocks; train: from 500,000, above the grasp protocol's seeds)."""
+    k = list(tasks.TASKS).index(tasks.get_task(task).name)
+    if split == "eval":
+        lo = scene_lib.EVAL_SEEDS[0] + (len(scene_lib.CONDITIONS) + k) * 100_000 + first
+    else:
+        lo = 500_000 + k * 100_000 + first
+    return scene_lib.check_seeds(lo + np.arange(n), split)
+
+
+def make_trials(env: TaskEnv, n: int, split: str = "all", seed_split: str = "eval",
+                first: int = 0) -> Trials:
+    """n episodes cycling over the combos of ``split`` ('all', 'train', 'eval')."""
+    prior = tasks.make_prior(env.spec.name, split=split, num_slots=int(env.cfg.num_slots))
+    seeds = task_seeds(env.spec.name, n, seed_split, first)
+    keys = jax.vmap(scene_lib.seed_key)(jnp.asarray(seeds))
+    combo = jnp.arange(n, dtype=jnp.int32) % len(prior.combos)
+    scenes, goals = jax.jit(jax.vmap(lambda k, c: tasks.sample(k, prior, c)))(keys, combo)
+    ek = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    xk = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+    scenes, goals, ek, xk = jax.device_put((scenes, goals, ek, xk))  # committed: no recompile
+    chosen = [prior.combos[int(c)] for c in np.asarray(combo)]
+    return Trials(scenes, goals, ek, xk, chosen,
+                  [tasks.instruction(env.spec, c) for c in chosen], seeds)
+
+
+def expert_rollout(env: TaskEnv, num_steps: int, with_obs: bool = False):
+    """fn(env_keys, expert_keys, scenes, goals) -> traj (see expert_multi.make_rollout)."""
+    ro = expert_multi.make_rollout(env, expert_multi.PlanExpert(env), num_steps, with_obs)
+    return lambda *a: ro(*a)[1]
+
+
+def policy_rollout(env: TaskEnv, policy, num_steps: int):
+    """fn(params, env_keys, scenes, goals, tokens [B, L], rng) -> traj [T, B, ...] with ee,
+    success, done, failed, stage. ``policy``: the posa_jax.policies contract."""
+    def rollout(params, env_keys, scenes, goals, tokens, rng):
+        def one_step(carry, t):
+            st, ps, key = carry
+            key, k = jax.random.split(key)
+            ps, act, _ = policy.act(params, ps, st, t, k)
+            nst = jax.vmap(env.step)(st, act)
+            ee = jax.vmap(lambda s: env.proprio(s.data)[1])(nst)
+            return (nst, ps, key), dict(ee=ee, success=nst.success, done=nst.done,
+                                        failed=nst.failed, stage=nst.stage)
+        st = jax.vmap(env.reset)(env_keys, scenes, goals)
+        k0, rng = jax.random.split(rng)
+        ps = policy.init(params, k0, st, tokens)
+        return jax.lax.scan(one_step, (st, ps, rng), jnp.arange(num_steps, dtype=jnp.int32))[1]
+    return rollout
+
+
+def stage_metrics(traj: dict) -> dict[str, np.ndarray]:
+    """Per-episode: stage [B, NS] reached, success [B], steps_to_success [B] (NaN if none),
+    stage_step [B, NS] first step each stage was reached (NaN if never), failed [B]."""
+    stage = np.asarray(traj["stage"], bool)                  # [T, B, NS]
+    succ = np.asarray(traj["success"], bool)
+    reached = stage.any(0)
+    first = np.where(reached, stage.argmax(0) + 1, np.nan)
+    return dict(stage=reached, success=succ[-1], stage_step=first,
+                steps_to_success=np.where(succ[-1], succ.argmax(0) + 1, np.nan),
+                failed=np.asarray(traj["failed"], bool)[-1])
+
+
+def summarize(spec: tasks.TaskSpec, m: dict, combos=None) -> dict:
+    """{trials, stages: {name: {rate, ci95, successes}}, overall: {...}, per_combo (if given)}."""
+    n = int(m["success"].size)
+
+    def cell(x):
+        k = int(np.sum(x))
+        return dict(successes=k, rate=k / max(n, 1), ci95=list(wilson(k, n)))
+
+    out = dict(trials=n, stages={s: cell(m["stage"][:, i]) for i, s in enumerate(spec.stages)},
+               overall=cell(m["success"]), diverged=int(np.sum(m["failed"])))
+    steps = m["steps_to_success"]
+    out["steps_to_success"] = float(np.nanmean(steps)) if np.isfinite(steps).any() else None
+    if combos is not None:
+        per = {}
+        for c in sorted(set(map(tuple, combos))):
+            idx = np.asarray([tuple(x) == c for x in combos])
+            per[tasks.instruction(spec, c)] = dict(trials=int(idx.sum()),
+                                                   successes=int(m["success"][idx].sum()))
+        out["per_combo"] = per
+    return out
+
+
+def stage_table(results: dict) -> str:
+    """Markdown: one table per task, rows = policies, columns = its stages + Overall (%).
+    ``results``: {policy: {task: summarize(...)}}."""
+    by_task: dict = {}
+    for pol, cells in results.items():
+        for task, cell in cells.items():
+            by_task.setdefault(task, []).append((pol, cell))
+    lines = []
+    for task, rows in by_task.items():
+        stages = tasks.get_task(task).stages
+        head = [STAGE_LABELS.get(s, s) for s in stages] + ["Overall", "n"]
+        lines += [f"### {task}: \"{tasks.get_task(task).template}\"", "",
+                  "| Method | " + " | ".join(head) + " |",
+                  "|---" * (len(head) + 1) + "|"]
+        for pol, cell in rows:
+            vals = [f"{100 * cell['stages'][s]['rate']:.1f}" for s in stages]
+            vals += [f"{100 * cell['overall']['rate']:.1f}", str(cell["trials"])]
+            lines.append(f"| {pol} | " + " | ".join(vals) + " |")
+        lines.append("")
+    return "\n".join(lines)
