@@ -186,21 +186,26 @@ class GraspEnv:
                                length=self.substeps)
         return refresh(m, data)
 
-    def step(self, state: EnvState, action: jax.Array) -> EnvState:
-        """Applies one control step. action: [17] (ValueError on another width)."""
+    def advance(self, state, action: jax.Array):
+        """The physics part of a step shared by every task: validates the [17] action, runs
+        the substeps and freezes a finished or diverged episode. -> (data, failed)."""
         action = jnp.asarray(action)
         if action.ndim != 1 or action.shape[-1] != ACTION_DIM:
             raise ValueError(f"action must have shape [{ACTION_DIM}] (ee pos 3 + rot6d 6 + "
                              f"joints 7 + gripper 1) per env, got {action.shape}")
-        cfg, i, scene = self.cfg, self.ids, state.scene
-        m = self.model_for(scene)
+        m = self.model_for(state.scene)
         ctrl, bad = self.ctrl_from_action(action.astype(jnp.float32), state.data.ctrl)
         new = self.physics(m, state.data.replace(ctrl=ctrl))
         diverged = ~(jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
-                     & jnp.all(jnp.abs(new.qacc) < cfg.max_qacc))
+                     & jnp.all(jnp.abs(new.qacc) < self.cfg.max_qacc))
         keep_old = state.done | diverged
         data = jax.tree_util.tree_map(lambda a, b: jnp.where(keep_old, a, b), state.data, new)
-        failed = state.failed | ((bad | diverged) & ~state.done)
+        return data, state.failed | ((bad | diverged) & ~state.done)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        """Applies one control step. action: [17] (ValueError on another width)."""
+        cfg, i, scene = self.cfg, self.ids, state.scene
+        data, failed = self.advance(state, action)
         # success bookkeeping
         xpos = data.xpos[i.obj_body]                                       # [S,3]
         rest = self.cat["rest_z"][scene.obj_id[0]]

@@ -141,18 +141,8 @@ class TaskEnv(GraspEnv):
 
     # ------------------------------------------------------------------ step
     def step(self, state: TaskState, action: jax.Array) -> TaskState:
-        action = jnp.asarray(action)
-        if action.ndim != 1 or action.shape[-1] != 17:
-            raise ValueError(f"action must have shape [17] per env, got {action.shape}")
         cfg = self.cfg
-        m = self.model_for(state.scene)
-        ctrl, bad = self.ctrl_from_action(action.astype(jnp.float32), state.data.ctrl)
-        new = self.physics(m, state.data.replace(ctrl=ctrl))
-        diverged = ~(jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
-                     & jnp.all(jnp.abs(new.qacc) < cfg.max_qacc))
-        keep_old = state.done | diverged
-        data = jax.tree_util.tree_map(lambda a, b: jnp.where(keep_old, a, b), state.data, new)
-        failed = state.failed | ((bad | diverged) & ~state.done)
+        data, failed = self.advance(state, action)
         tests, lid_held = self.stage_tests(state, data)
         live = ~state.done & ~failed
         stage, prev = [], jnp.array(True)
