@@ -75,5 +75,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    import posa_jax  # noqa: F401
     main()

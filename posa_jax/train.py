@@ -21,7 +21,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -31,7 +30,7 @@ from posa_jax.data import rlds
 from posa_jax.data.windows import WindowLoader
 from posa_jax.models import policy as policy_lib
 from posa_jax.tokenizer import make_tokenizer
-from posa_jax.training import TrainState, init_train_state, make_optimizer, make_train_step
+from posa_jax.training import init_train_state, make_optimizer, make_train_step
 
 
 class NonFiniteLoss(RuntimeError):
