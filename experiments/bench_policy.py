@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 
@@ -28,16 +26,10 @@ import numpy as np  # noqa: E402
 import posa_jax  # noqa: E402,F401
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.training import init_train_state, make_optimizer, make_train_step  # noqa: E402
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12}  # dense bf16 tensor-core peak, SXM
-
-
-def commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "HEAD"], text=True).strip()
-    except Exception:  # noqa: BLE001 - the device copy has no .git
-        return os.environ.get("POSA_COMMIT", "unknown")
 
 
 def timed(fn, *args, repeats=30, warmup=3):
@@ -155,9 +147,8 @@ def main():
     for name in ("clip_vision", "dino"):
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
-    res = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__,
-               python=platform.python_version(), commit=commit(), config="tiny" if args.quick
-               else "paper", attention_impl=impl, batch_images_per_sample=2)
+    res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
+               batch_images_per_sample=2)
     print(json.dumps(res), flush=True)
     res["encoders"] = bench_encoders(config, impl, repeats)
     res["encoders"].update(bench_torch_encoders(config, repeats) if not args.quick else {})

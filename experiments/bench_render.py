@@ -17,8 +17,6 @@ import argparse
 import functools
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 import traceback
@@ -49,6 +47,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim import render as R  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -121,35 +120,6 @@ def mjx_ray_fn(mx, cams, h, w):
   return jax.jit(jax.vmap(one))
 
 
-def versions():
-  out = {"python": platform.python_version(), "jax": jax.__version__, "mujoco": mujoco.__version__}
-  for mod in ("jaxlib", "flax"):
-    try:
-      out[mod] = __import__(mod).__version__
-    except Exception:  # noqa: BLE001
-      pass
-  try:
-    from importlib.metadata import version
-    out["mujoco-mjx"] = version("mujoco-mjx")
-  except Exception:  # noqa: BLE001
-    pass
-  return out
-
-
-def git_commit():
-  """HEAD's hash (with "-dirty" if the tree has changes), else $GIT_COMMIT, else "unknown"."""
-  try:
-    run = functools.partial(subprocess.run, cwd=HERE, capture_output=True, text=True, timeout=10)
-    head = run(["git", "rev-parse", "HEAD"])
-    sha = head.stdout.strip()
-    if head.returncode == 0 and len(sha) == 40:
-      dirty = run(["git", "status", "--porcelain", "--untracked-files=no"]).stdout.strip()
-      return sha + ("-dirty" if dirty else "")
-  except Exception:  # noqa: BLE001
-    pass
-  return os.environ.get("GIT_COMMIT", "unknown")
-
-
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--quick", action="store_true", help="tiny CPU run")
@@ -169,8 +139,7 @@ def main(argv=None):
     max_iters = 50
   m, d, cams = world_scene()
   result = dict(
-      benchmark="render", device=str(jax.devices()[0].device_kind),
-      backend=jax.default_backend(), versions=versions(), git_commit=git_commit(),
+      benchmark="render", **provenance(),
       scene=dict(ngeom=int(m.ngeom), cameras=list(cams)), quick=args.quick,
       note="env-frames/s = envs * (both cameras) rendered per second", cases=[])
   os.makedirs(os.path.dirname(args.out), exist_ok=True)

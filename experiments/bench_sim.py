@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -25,23 +24,15 @@ import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from posa_jax.sim import assets, defaults, scene as scene_lib  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 from posa_jax.data import generate as gen  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "bench_sim.json")
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=os.path.dirname(OUT), check=True).stdout.strip()
-    except Exception:  # noqa: BLE001
-        return "unknown"
 
 
 def _timed(fn, *args, repeats: int):
@@ -121,7 +112,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny CPU sizes")
     ap.add_argument("--envs", default="1024,4096")
     ap.add_argument("--control-steps", type=int, default=20)
-    ap.add_argument("--demo-batch", type=int, default=256)
+    ap.add_argument("--demo-batch", type=int, default=256, help="0: physics only")
     ap.add_argument("--out", default=OUT)
     args = ap.parse_args()
     envs = [4] if args.quick else [int(x) for x in args.envs.split(",")]
@@ -130,16 +121,23 @@ def main():
     cfg = defaults.sim_config()
     cfg.render = False
     env = GraspEnv(cfg)
-    result = dict(device=str(jax.devices()[0].device_kind), backend=jax.default_backend(),
-                  jax=jax.__version__, mujoco=mujoco.__version__,
-                  mujoco_mjx=getattr(mjx, "__version__", mujoco.__version__),
-                  git_commit=_git_commit(), quick=args.quick, physics=[], demos=None)
+    result = dict(provenance(), quick=args.quick, physics=[], demos=None)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+
+    def save():  # after every case: a run cut short keeps what it measured
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+
     for n in envs:
         r = bench_physics(env, n, control_steps, repeats)
         print(f"physics {n} envs: {r['physics_steps_per_s']:.0f} steps/s (bare mjx.step "
               f"{r['bare_mjx_steps_per_s']:.0f}), compile {r['compile_and_first_s']:.1f} s",
               flush=True)
         result["physics"].append(r)
+        save()
+    if not args.quick and args.demo_batch <= 0:
+        print(f"wrote {args.out} (no demo benchmark: --demo-batch 0)")
+        return
     dcfg = defaults.sim_config()
     if args.quick:
         dcfg.image_size, dcfg.episode_length = 32, 10
@@ -147,9 +145,7 @@ def main():
     print(f"demos: {r['demos_per_minute']:.1f} demos/min at batch {r['batch']} "
           f"({r['successes']}/{r['batch']} succeeded)", flush=True)
     result["demos"] = r
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
+    save()
     print(f"wrote {args.out}")
 
 

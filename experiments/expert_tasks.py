@@ -25,6 +25,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from posa_jax import task_eval  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim import defaults, tasks  # noqa: E402
 from posa_jax.sim.task_env import TaskEnv  # noqa: E402
 
@@ -76,7 +77,7 @@ def main():
     table = task_eval.stage_table({"expert": cells})
     print(table)
     out = dict(mode="quick" if a.quick else "full", scenes_per_task=scenes, batch=batch,
-               device=jax.devices()[0].device_kind, jax=jax.__version__,
+               **provenance(),
                results={"expert": cells}, table_markdown=table)
     os.makedirs(os.path.dirname(os.path.abspath(a.output)), exist_ok=True)
     with open(a.output, "w") as f:

@@ -3,6 +3,8 @@
     python -m posa_jax.evaluate --config configs/sim_grasp.py --checkpoint runs/grasp \
         [--checkpoint runs/baseline] [--conditions basic,unseen_lighting] [--trials 100] \
         [--output runs/eval]
+    python -m posa_jax.evaluate --config configs/sim_tasks.py --checkpoint runs/tasks \
+        --tasks box_long,place_side --trials 100        # stage table (posa_jax.task_eval)
 
 ``--checkpoint expert`` and ``--checkpoint random`` evaluate the scripted expert and a random
 policy through the same path. For every (policy, condition) cell: ``trials`` episodes per target
@@ -29,6 +31,7 @@ import numpy as np
 
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax import policies
+from posa_jax.provenance import provenance
 from posa_jax.models import policy as policy_lib
 from posa_jax.sim import objects, scene as scene_lib
 from posa_jax.sim.env import ACTION_DIM, STATE_DIM, GraspEnv
@@ -273,7 +276,7 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
     results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
                              replan_every=int(ev.replan_every),
                              episode_length=int(config.sim.episode_length),
-                             device=jax.devices()[0].device_kind, jax=jax.__version__,
+                             **provenance(),
                              seeds=f"EVAL_SEEDS block per condition from "
                                    f"{scene_lib.EVAL_SEEDS[0]}"),
                    policies={})
@@ -319,6 +322,9 @@ def main(argv=None):
     flags.DEFINE_string("conditions", None, "comma-separated; default config.eval.conditions")
     flags.DEFINE_integer("trials", None, "episodes per object per condition")
     flags.DEFINE_string("output", None, "output dir (default <first checkpoint>/eval)")
+    flags.DEFINE_string("tasks", None, "comma-separated long-horizon / spatial tasks "
+                        "(posa_jax.sim.tasks): a stage table instead of the grasp conditions")
+    flags.DEFINE_string("combos", "eval", "tasks only: instruction combos, eval (held out) / all")
     flags.mark_flags_as_required(["config", "checkpoint"])
 
     def _main(_):
@@ -326,10 +332,17 @@ def main(argv=None):
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         f = flags.FLAGS
         cfg = f.config
-        conds = parse_conditions(f.conditions or cfg.eval.conditions)
         trials = f.trials or int(cfg.eval.trials)
         out = f.output or cfg.eval.output or os.path.join(
             f.checkpoint[0] if os.path.isdir(f.checkpoint[0]) else "runs", "eval")
+        if f.tasks:
+            from posa_jax import task_eval
+            names = [t.strip() for t in f.tasks.split(",") if t.strip()]
+            task_eval.evaluate_tasks(cfg, f.checkpoint, names, trials, out, f.combos)
+            print(open(os.path.join(out, "results.md")).read())
+            print(f"[eval] results in {os.path.abspath(out)}")
+            return
+        conds = parse_conditions(f.conditions or cfg.eval.conditions)
         res = evaluate(cfg, f.checkpoint, conds, trials, out, int(cfg.eval.videos))
         print(open(os.path.join(out, "results.md")).read())
         print(f"[eval] results in {os.path.abspath(out)}")

@@ -153,3 +153,56 @@ def stage_table(results: dict) -> str:
             lines.append(f"| {pol} | " + " | ".join(vals) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def evaluate_tasks(config, checkpoints: list[str], task_names: list[str], trials: int,
+                   output: str, split: str = "eval") -> dict:
+    """Stage-wise evaluation of policies on tasks; writes results.json and results.md.
+
+    ``checkpoints``: workdirs / export folders, or ``expert`` (the task's plan expert) or
+    ``random``. ``split``: which instruction combos ('eval' = the held-out ones, 'all').
+    Seeds come from the task's evaluation block (``task_seeds``), never from generation.
+    """
+    import json
+    import os
+    import time
+
+    from posa_jax.evaluate import resolve_policy
+    from posa_jax.provenance import provenance
+
+    for name in task_names:
+        tasks.get_task(name)  # unknown names fail before any compile
+    replan = int(config.eval.replan_every)
+    results: dict = {}
+    for name in task_names:
+        env = TaskEnv(config.sim, name)
+        steps = int(env.cfg.episode_length)
+        tr = make_trials(env, trials, split=split)
+        for spec in checkpoints:
+            t0 = time.time()
+            if spec == "expert":
+                label = "expert"
+                traj = jax.jit(expert_rollout(env, steps))(*tr.args)
+            else:
+                label, pol, params, tok, _ = resolve_policy(spec, env, replan)
+                tokens = jnp.asarray(tok(tr.instructions))
+                fn = jax.jit(policy_rollout(env, pol, steps))
+                traj = fn(params, tr.env_keys, tr.scenes, tr.goals, tokens,
+                          jax.random.PRNGKey(0))
+            m = stage_metrics(jax.device_get(traj))
+            cell = summarize(env.spec, m, tr.combos)
+            cell["seconds"] = time.time() - t0
+            results.setdefault(label, {})[name] = cell
+            print(f"[eval] {label:>12s} {name:>14s}: overall "
+                  f"{100 * cell['overall']['rate']:5.1f}% of {cell['trials']} "
+                  f"({cell['seconds']:.1f} s)", flush=True)
+    table = stage_table(results)
+    os.makedirs(output, exist_ok=True)
+    out = dict(meta=dict(tasks=task_names, trials=trials, combos=split, replan_every=replan,
+                         **provenance()),
+               results=results, table_markdown=table)
+    with open(os.path.join(output, "results.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    with open(os.path.join(output, "results.md"), "w") as f:
+        f.write(table)
+    return out

@@ -145,10 +145,16 @@ def main(argv):
     del argv
     from absl import flags
     config = flags.FLAGS.config
+    gc = config.generate
+    if gc.get("data_dir") and not gc.get("overwrite", False):
+        from posa_jax.data import rlds
+        final = os.path.join(str(gc.data_dir), str(gc.name), rlds.DEFAULT_VERSION)
+        if os.path.exists(final):  # fail before minutes of generation, not after
+            raise SystemExit(f"{final} already exists; pick another --config.generate.name "
+                             f"(or data dir), or pass --config.generate.overwrite=True")
     episodes, summary = generate(config)
     print("summary: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                                  for k, v in summary.items()))
-    gc = config.generate
     if gc.get("data_dir") and episodes:
         path = save_episodes(episodes, str(gc.data_dir), str(gc.name),
                              bool(gc.get("overwrite", False)))

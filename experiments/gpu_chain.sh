@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# One GPU run of the whole chain for a config: demos -> RLDS -> training -> evaluation.
+# Every stage is skipped when its output already exists, so running it again on the same
+# machine continues (training resumes from its newest checkpoint).
+#
+#   CONFIG=configs/sim_grasp.py RUN=runs/grasp TRAIN_SECONDS=300 \
+#     EVAL="--conditions basic,unseen_lighting --trials 100" bash experiments/gpu_chain.sh
+#
+# Variables: CONFIG, RUN (workdir), DATA (data dir, default runs/data), GEN_ARGS / TRAIN_ARGS
+# (extra --config.* flags), TRAIN_SECONDS (time budget of this call's training), EVAL (flags
+# for posa_jax.evaluate; empty = no evaluation), RESULTS (where logs, plots and tables are
+# copied, default $RUN/results).
+set -uo pipefail
+: "${CONFIG:?set CONFIG}" "${RUN:?set RUN}"
+DATA=${DATA:-runs/data}
+RESULTS=${RESULTS:-$RUN/results}
+mkdir -p "$RESULTS"
+log() { echo "[chain $(date +%H:%M:%S)] $*"; }
+name=$(python - "$CONFIG" ${GEN_ARGS:-} <<'PY'
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("c", sys.argv[1]); m = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(m); c = m.get_config()
+for a in sys.argv[2:]:
+    if a.startswith("--config.data.name="): c.data.name = a.split("=", 1)[1]
+print(c.data.name)
+PY
+)
+name=${name##*$'\n'}  # the last line: imports may print before it
+if [ ! -d "$DATA/$name" ]; then
+  log "generating $name into $DATA"
+  python -m posa_jax.data.generate --config "$CONFIG" --config.data.dir="$DATA" ${GEN_ARGS:-} \
+    2>&1 | tr '\r' '\n' | grep -v '^demos\|demos:' ; [ "${PIPESTATUS[0]}" = 0 ] || exit 1
+else
+  log "dataset $DATA/$name exists"
+fi
+log "training $RUN for at most ${TRAIN_SECONDS:-0} s"
+python -m posa_jax.train --config "$CONFIG" --workdir "$RUN" --config.data.dir="$DATA" \
+  --config.train.max_seconds="${TRAIN_SECONDS:-0}" ${TRAIN_ARGS:-} 2>&1 | tr '\r' '\n' \
+  | awk '/it\/s|s\/it/ {n++; if (n % 20) next} {print}'
+[ "${PIPESTATUS[0]}" = 0 ] || exit 1
+python - "$RUN" "$RESULTS" <<'PY'
+import json, os, sys
+from posa_jax import viz
+hist = json.load(open(os.path.join(sys.argv[1], "train_history.json")))
+viz.loss_curves(hist, os.path.join(sys.argv[2], "loss.png"), os.path.basename(sys.argv[1]))
+print("[chain] last:", json.dumps(hist[-1]) if hist else None)
+PY
+if [ -n "${EVAL:-}" ]; then
+  log "evaluating: $EVAL"
+  python -m posa_jax.evaluate --config "$CONFIG" --checkpoint "$RUN" --output "$RESULTS/eval" \
+    $EVAL 2>&1 || exit 1
+fi
+log "done"
