@@ -4,6 +4,8 @@ before compiling."""
 
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -97,3 +99,28 @@ def test_results_table_and_plots(tmp_path, evaluator, env):
     assert "| expert |" in table and "[" in table
     viz.distance_curves(res, str(tmp_path / "d.png"))
     assert (tmp_path / "d.png").stat().st_size > 1000
+
+
+def test_task_stage_table_through_the_cli(tmp_path):
+    """``--tasks``: a stage table (results.json + results.md) for a policy on a task, seeds from
+    the task's evaluation block; an unknown task name fails before anything compiles."""
+    from posa_jax import task_eval
+    from tests.test_policy import load_config
+
+    cfg = load_config("quickstart")
+    with pytest.raises(ValueError, match="unknown task 'stack'; valid: box_long"):
+        task_eval.evaluate_tasks(cfg, ["random"], ["stack"], 2, str(tmp_path / "x"))
+    assert not (tmp_path / "x").exists()
+    out = tmp_path / "eval"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-m", "posa_jax.evaluate", "--config",
+                           "configs/quickstart.py", "--checkpoint", "random", "--tasks",
+                           "place_side", "--trials", "2", "--output", str(out)],
+                          cwd=root, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    cell = res["results"]["random"]["place_side"]
+    assert cell["trials"] == 2 and cell["overall"]["rate"] == 0.0
+    assert set(cell["stages"]) == {"pick_up", "at_side"}
+    assert res["meta"]["commit"] and res["meta"]["device"]
+    assert "| random | 0.0 | 0.0 | 0.0 | 2 |" in (out / "results.md").read_text()
