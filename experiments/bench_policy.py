@@ -137,7 +137,7 @@ def main():
     ap.add_argument("--out", default="experiments/results/bench_policy.json")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--attention", default="cudnn", help="bf16 attention implementation")
-    ap.add_argument("--train-batches", default="16,64", help="train-step batch sizes")
+    ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
     args = ap.parse_args()
     repeats = 5 if args.quick else args.repeats
@@ -150,9 +150,16 @@ def main():
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
                batch_images_per_sample=2)
     print(json.dumps(res), flush=True)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+
+    def save():  # after every section: a run cut short keeps what it measured
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=2)
+
     res["encoders"] = bench_encoders(config, impl, repeats)
     res["encoders"].update(bench_torch_encoders(config, repeats) if not args.quick else {})
     print(json.dumps(res["encoders"]), flush=True)
+    save()
 
     model = P.build_policy(config, [49406, 320, 49407])
     params = jax.jit(lambda r: P.init_params(model, r))(jax.random.key(0))
@@ -166,6 +173,7 @@ def main():
         res["policy_call"][f"batch{b}"] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
                                                flow_steps=config.loss.flow_steps)
         print(b, res["policy_call"][f"batch{b}"], flush=True)
+        save()
 
     tx = make_optimizer(config.optim, params)
     step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
@@ -194,10 +202,8 @@ def main():
             entry["mfu"] = flops / med / PEAK_BF16[kind]
         res["train_step"][f"batch{b}"] = entry
         print(b, entry, flush=True)
+        save()
         del state
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(res, f, indent=2)
     print(json.dumps(res, indent=2))
 
 

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Every GPU number quoted in the README, in one run on one card (about 10 minutes):
+#   1. experiments/bench_sim.py     MJX physics steps/s at 1024 and 4096 envs
+#   2. experiments/bench_policy.py  paper config: encoders vs PyTorch, policy call, train step
+#   3. experiments/gpu_chain.sh     sim_grasp: demos -> RLDS -> training -> 5-condition eval
+#   4. posa_jax.evaluate --tasks    stage tables of that policy on the long-horizon/spatial tasks
+# Results go to $RESULTS (default experiments/results/gpu); logs beside them. Each stage has a
+# time limit (seconds: T_SIM, T_POLICY, T_CHAIN, T_TASKS) so one slow stage cannot starve the
+# rest; a stage that runs out keeps what it wrote. PACK=FILE keeps a .tgz of $R up to date. Run again on the same machine to continue
+# the training (it resumes) and re-evaluate.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+R=${RESULTS:-experiments/results/gpu}
+mkdir -p "$R/grasp"
+nvidia-smi -L 2>/dev/null || true
+stage() { local t=$1 name=$2; shift 2; echo "[gpu] $name (limit ${t} s)"; local s=$SECONDS
+  timeout "$t" "$@" >"$R/$name.log" 2>&1; echo "[gpu] $name: rc $? after $((SECONDS - s)) s"
+  grep -v "Generating\|Shuffling\|examples/s\|^\s*$" "$R/$name.log" | tail -n "${TAIL:-12}"
+  pack; }
+# On the device machine only a few files come back: keep one archive of $R, refreshed per stage.
+pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
+[ "${T_SIM:-80}" -gt 0 ] && stage "${T_SIM:-80}" bench_sim python experiments/bench_sim.py \
+  --control-steps 10 --demo-batch 0 --out "$R/bench_sim.json"
+[ "${T_POLICY:-140}" -gt 0 ] && stage "${T_POLICY:-140}" bench_policy \
+  python experiments/bench_policy.py --repeats 20 --out "$R/bench_policy.json"
+export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL="--trials 100"
+export GEN_ARGS="--config.generate.demos_per_cell=2 --config.generate.batch_size=300"
+export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS="--config.train.num_steps=6000 \
+--config.optim.total_steps=6000 --config.optim.warmup_steps=300 \
+--config.optim.anchor_warmup_steps=600 --config.train.checkpoint_every=500 \
+--config.train.val_every=500"
+TAIL=40 stage "${T_CHAIN:-300}" chain bash experiments/gpu_chain.sh
+cp "$(ls "$R"/grasp/eval/videos/*.gif 2>/dev/null | head -1)" "$R/grasp/" 2>/dev/null; pack
+[ -d runs/grasp/export ] && TAIL=30 stage "${T_TASKS:-60}" tasks python -m posa_jax.evaluate \
+  --config configs/sim_tasks.py --checkpoint runs/grasp --tasks ${TASKS:-place_side} \
+  --trials 100 --combos all --output "$R/tasks"
+echo "[gpu] done in $SECONDS s"
