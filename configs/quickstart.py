@@ -29,6 +29,7 @@ def get_config():
     g.overwrite = False
     c.data.dir = "runs/quickstart/data"
     c.data.block_episodes = 8
+    c.model.relative_actions = True  # chunks relative to the observed state (posa_jax.actions)
 
     c.train.batch_size = 16
     c.train.num_steps = 300

@@ -32,6 +32,7 @@ def get_config():
 
     m = c.model
     m.image_size = 96
+    m.relative_actions = True       # chunks relative to the observed state
     m.text = text_config(258, 77, width=128, depth=2, num_heads=4, mlp_dim=512, embed_dim=128,
                          eos_token_id=257)
     # CLIP-like patch 8 -> a 12x12 anchor grid (the paper's sigmas then cover several patches);

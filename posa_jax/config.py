@@ -57,6 +57,7 @@ def base_config() -> ml_collections.ConfigDict:
     m.state_dim = 17
     m.action_dim = 17
     m.chunk = 30                   # action chunk H
+    m.relative_actions = False     # chunks relative to the observed state (posa_jax.actions)
     m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)

@@ -11,6 +11,8 @@ rollout serves every checkpoint of the same architecture.
   from the open-loop part of the chunk while calling the network 3x less than every-5; chunk
   execution without replanning (30 of 30) made contact-rich grasps brittle in openpi/ACT-style
   systems. The anchor maps of the last replan are kept in the state (for videos).
+  Chunks come back in absolute units (relative chunks, ``config.model.relative_actions``, are
+  added to the observed state) with the gripper command thresholded at 0.5.
 - ``ExpertPolicy``: the scripted expert through the same path (a harness check).
 - ``RandomPolicy``: uniform joint targets and gripper commands (must score 0).
 """
@@ -21,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from posa_jax import actions as actions_lib
 from posa_jax.data import stats as stats_lib
 from posa_jax.models import policy as policy_lib
 from posa_jax.sim import assets
@@ -39,6 +42,9 @@ class LearnedPolicy:
         chunk = model.config.model.chunk
         if not 1 <= replan_every <= chunk:
             raise ValueError(f"replan_every={replan_every} must be in [1, chunk={chunk}]")
+        self.relative = bool(model.config.model.get("relative_actions", False))
+        if self.relative:
+            stats_lib.require_relative(stats, "the checkpoint's statistics")
         self.env, self.model, self.stats = env, model, stats
         self.k, self.flow_steps = int(replan_every), flow_steps
         self.name = "posa"
@@ -50,7 +56,15 @@ class LearnedPolicy:
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,
                                               return_encoding=True)
         maps = jax.nn.sigmoid(enc["anchor_logits"])
-        return stats_lib.unnormalize(acts, self.stats, "action"), maps
+        if self.relative:
+            raw = actions_lib.to_absolute(
+                stats_lib.unnormalize(acts, self.stats, "relative_action"), obs["state"])
+        else:
+            raw = stats_lib.unnormalize(acts, self.stats, "action")
+        # the demos' gripper command is binary (open 0 / closed 1): a sampled 0.6 would half-
+        # close the fingers, so it is thresholded as openpi / Octo do
+        grip = (raw[..., -1:] > 0.5).astype(raw.dtype)
+        return jnp.concatenate([raw[..., :-1], grip], axis=-1), maps
 
     def init(self, params, rng, env_states, tokens):
         b = tokens.shape[0]

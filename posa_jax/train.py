@@ -66,7 +66,8 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
                           seed=config.seed, shuffle=shuffle,
                           block_episodes=config.data.block_episodes,
                           prefetch=config.data.prefetch, num_shards=jax.process_count(),
-                          shard_index=jax.process_index())
+                          shard_index=jax.process_index(),
+                          relative=bool(config.model.relative_actions))
     return ds, loader
 
 

@@ -284,6 +284,39 @@ def test_windows_at_episode_end(written, episodes):
         windows.window_at(prep, length)
 
 
+def test_relative_action_chunks(written, episodes):
+    """model.relative_actions: each chunk minus the state at t in action layout, normalised by
+    the ``relative_action`` statistics, which cover exactly the (t, k) pairs the loader builds;
+    unnormalise + reference(state_t) gives the raw actions back."""
+    from posa_jax import actions as actions_lib
+    data_dir, path = written
+    ds = rlds.load_dataset(data_dir)
+    stats = ds.stats
+    want = episodes[source_index(path)["train"][0]]
+    st = want["state"][7]
+    ref = actions_lib.reference(st)
+    np.testing.assert_array_equal(ref[0:3], st[8:11])     # ee position
+    np.testing.assert_array_equal(ref[3:9], st[11:17])    # ee rot6d
+    np.testing.assert_array_equal(ref[9:16], st[0:7])     # joints
+    assert ref[16] == 0.0                                 # gripper stays absolute
+    prep = windows.prepare_episode(ds[0], stats, ByteTokenizer(context_length=48), relative=True)
+    length = len(want["action"])
+    for t in (0, 7, length - 3):
+        w = windows.window_at(prep, t)
+        idx, _ = windows.chunk_indices(t, length)
+        back = actions_lib.to_absolute(
+            stats_lib.unnormalize(w["actions"], stats, "relative_action"), want["state"][t])
+        np.testing.assert_allclose(back, want["action"][idx], atol=2e-6)
+    pairs = np.concatenate([actions_lib.relative_chunks(episodes[i]["state"],
+                                                       episodes[i]["action"], 30)
+                            for i in source_index(path)["train"]])
+    np.testing.assert_allclose(stats["relative_action"]["mean"], pairs.mean(0), rtol=1e-6,
+                               atol=1e-7)
+    no_rel = {k: v for k, v in stats.items() if k != "relative_action"}
+    with pytest.raises(ValueError, match="no 'relative_action' statistics.*relative_actions=False"):
+        windows.prepare_episode(ds[0], no_rel, ByteTokenizer(context_length=48), relative=True)
+
+
 def make_loader(written, **kw):
     ds = rlds.load_dataset(written[0])
     args = dict(batch_size=8, seed=5, block_episodes=2, prefetch=2)

@@ -5,7 +5,11 @@ checkpoint so a policy is always unnormalised with the statistics it was trained
 
     {"format": 1, "split": "train", "num_episodes": N, "num_steps": M, "std_floor": 1e-3,
      "state":  {"mean": [S], "std": [S], "min": [S], "max": [S], "q01": [S], "q99": [S]},
-     "action": {... [A] ...}}
+     "action": {... [A] ...},
+     "relative_action": {... [A] ...}}
+
+``relative_action`` (``posa_jax.actions``) covers every (step t, chunk offset k) pair the loader
+builds: action[t + k] minus the state at t in action layout, for k < ``chunk``.
 
 Statistics are per dimension over every step of the episodes given, in float64, then stored
 as JSON floats (``std`` is the population standard deviation, ``q01``/``q99`` the 1st/99th
@@ -42,16 +46,24 @@ def array_stats(x: np.ndarray) -> dict[str, list[float]]:
 
 
 def compute_stats(episodes: Sequence[Mapping[str, Any]], split: str = "train",
-                  std_floor: float = STD_FLOOR) -> dict:
-    """Statistics of ``state`` [T, S] and ``action`` [T, A] over all steps of ``episodes``."""
+                  std_floor: float = STD_FLOOR, chunk: int = 30) -> dict:
+    """Statistics of ``state`` [T, S] and ``action`` [T, A] over all steps of ``episodes``,
+    and of the ``chunk``-step relative action chunks (``posa_jax.actions``)."""
+    from posa_jax import actions as actions_lib
     states = [np.asarray(episodes[i]["state"]) for i in range(len(episodes))]
     actions = [np.asarray(episodes[i]["action"]) for i in range(len(episodes))]
     if not states:
         raise ValueError("cannot compute statistics of zero episodes")
-    return {"format": FORMAT, "split": split, "num_episodes": len(states),
-            "num_steps": int(sum(len(s) for s in states)), "std_floor": float(std_floor),
-            "state": array_stats(np.concatenate(states)),
-            "action": array_stats(np.concatenate(actions))}
+    out = {"format": FORMAT, "split": split, "num_episodes": len(states),
+           "num_steps": int(sum(len(s) for s in states)), "std_floor": float(std_floor),
+           "state": array_stats(np.concatenate(states)),
+           "action": array_stats(np.concatenate(actions))}
+    if states[0].shape[-1] == actions_lib.STATE_DIM and actions[0].shape[-1] == \
+            actions_lib.ACTION_DIM:
+        out["relative_action"] = array_stats(np.concatenate(
+            [actions_lib.relative_chunks(s, a, chunk) for s, a in zip(states, actions)]))
+        out["relative_chunk"] = int(chunk)
+    return out
 
 
 def save_stats(stats: Mapping[str, Any], path: str) -> str:
@@ -89,6 +101,15 @@ def validate_stats(stats: Mapping[str, Any], where: str = "stats") -> None:
         widths = {len(entry[f]) for f in FIELDS}
         if len(widths) != 1:
             raise ValueError(f"{where}: {key!r} fields have different widths {sorted(widths)}")
+
+
+def require_relative(stats: Mapping[str, Any], where: str = "the dataset") -> None:
+    """ValueError unless ``stats`` holds ``relative_action`` (model.relative_actions=True)."""
+    if "relative_action" not in stats:
+        raise ValueError(f"{where} has no 'relative_action' statistics (written by "
+                         f"posa_jax.data.rlds.write_episodes since relative action chunks "
+                         f"exist); re-generate the dataset, or train with "
+                         f"--config.model.relative_actions=False")
 
 
 def _mean_scale(entry: Mapping[str, Any], std_floor: float) -> tuple[np.ndarray, np.ndarray]:

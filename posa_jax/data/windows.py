@@ -6,7 +6,9 @@ width, L = tokenizer context)::
     images       uint8   [C, H, W, 3]  head then wrist, at step t
     state        float32 [S]           normalised (``posa_jax.data.stats.normalize``)
     actions      float32 [K, A]        normalised actions t .. t+K-1; past the episode's end the
-                                       last action is repeated
+                                       last action is repeated. With ``relative=True`` each is
+                                       taken relative to the state at t (``posa_jax.actions``)
+                                       and normalised with the ``relative_action`` statistics
     action_mask  bool    [K]           False on those repeated (padded) steps
     tokens       int32   [L]           the tokenized instruction
     ee_pos       float32 [3]           end-effector position at t, raw world frame
@@ -38,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from posa_jax import actions as actions_lib
 from posa_jax.data import stats as stats_lib
 from posa_jax.data.decode import InlineDecoder, ThreadDecoder, first_use_order
 
@@ -62,13 +65,21 @@ def chunk_indices(t: int, length: int, chunk: int = CHUNK) -> tuple[np.ndarray, 
 
 
 def prepare_episode(ep: Mapping[str, Any], stats: Mapping[str, Any],
-                    tokenizer: Callable[[Sequence[str]], np.ndarray]) -> dict[str, np.ndarray]:
-    """An episode dict (arrays [T, ...]) -> what windows are cut from (normalised once)."""
+                    tokenizer: Callable[[Sequence[str]], np.ndarray],
+                    relative: bool = False) -> dict[str, np.ndarray]:
+    """An episode dict (arrays [T, ...]) -> what windows are cut from (normalised once;
+    ``relative``: raw state and actions are kept for relative chunks, see the module doc)."""
     ee_pos = np.asarray(ep["ee_pos"], np.float32)
     tokens = np.asarray(tokenizer([ep["language_instruction"]]))
     if tokens.ndim != 2 or tokens.shape[0] != 1:
         raise ValueError(f"tokenizer must map a list of 1 text to [1, L]; got {tokens.shape}")
-    return {
+    extra = {}
+    if relative:
+        stats_lib.require_relative(stats)
+        extra = {"raw_state": np.asarray(ep["state"], np.float32),
+                 "raw_action": np.asarray(ep["action"], np.float32),
+                 "relative_stats": stats}
+    return {**extra,
         "head_image": np.asarray(ep["head_image"], np.uint8),
         "wrist_image": np.asarray(ep["wrist_image"], np.uint8),
         "state": stats_lib.normalize(np.asarray(ep["state"], np.float32), stats, "state"),
@@ -87,10 +98,15 @@ def window_at(prep: Mapping[str, np.ndarray], t: int, chunk: int = CHUNK) -> dic
     idx, mask = chunk_indices(t, length, chunk)
     event = int(prep["event"][t])
     valid = event >= 0
+    if "raw_action" in prep:
+        rel = actions_lib.to_relative(prep["raw_action"][idx], prep["raw_state"][t])
+        acts = stats_lib.normalize(rel, prep["relative_stats"], "relative_action")
+    else:
+        acts = prep["action"][idx]
     return {
         "images": np.stack([prep["head_image"][t], prep["wrist_image"][t]]),
         "state": prep["state"][t],
-        "actions": prep["action"][idx],
+        "actions": acts.astype(np.float32),
         "action_mask": mask,
         "tokens": prep["tokens"],
         "ee_pos": prep["ee_pos"][t],
@@ -136,6 +152,7 @@ class WindowLoader:
     threads that decode episodes ahead of use (0: decode in the producer thread); the batches
     are the same either way. ``block_episodes``: see the module docstring (None: all episodes
     stay decoded in memory, a full shuffle). ``num_epochs``: None iterates forever.
+    ``relative``: action chunks relative to the state at t (``config.model.relative_actions``).
     ``num_shards``/``shard_index`` (multi-host: ``jax.process_count()``/``process_index()``):
     every host walks the same global order in global batches of ``batch_size * num_shards``
     and takes its own ``batch_size`` slice, so the position (and a checkpoint) is the same on
@@ -149,7 +166,7 @@ class WindowLoader:
                  shuffle: bool = True, drop_remainder: bool = True,
                  block_episodes: int | None = 16, prefetch: int = 2,
                  num_epochs: int | None = None, decode_threads: int = 0,
-                 num_shards: int = 1, shard_index: int = 0):
+                 num_shards: int = 1, shard_index: int = 0, relative: bool = False):
         if batch_size < 1 or chunk < 1:
             raise ValueError(f"batch_size ({batch_size}) and chunk ({chunk}) must be >= 1")
         if not 0 <= shard_index < num_shards:
@@ -161,6 +178,9 @@ class WindowLoader:
                              "a full batch)")
         self.num_shards, self.shard_index = int(num_shards), int(shard_index)
         stats_lib.validate_stats(stats)
+        if relative:
+            stats_lib.require_relative(stats)
+        self.relative = bool(relative)
         self.dataset, self.tokenizer, self.stats = dataset, tokenizer, stats
         self.batch_size, self.chunk, self.seed = int(batch_size), int(chunk), int(seed)
         self.shuffle, self.drop_remainder = bool(shuffle), bool(drop_remainder)
@@ -206,7 +226,8 @@ class WindowLoader:
     def _episode(self, i: int) -> dict:
         prep = self._cache.get(i)
         if prep is None:
-            prep = prepare_episode(self._decoder.get(i), self.stats, self.tokenizer)
+            prep = prepare_episode(self._decoder.get(i), self.stats, self.tokenizer,
+                                   self.relative)
             self._cache[i] = prep
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
