@@ -2,7 +2,7 @@
 
 Every results file (benchmarks, evaluations, tables) records ``provenance()`` so a number can be
 traced to the card and code that produced it. On a machine without the repository's ``.git``
-(a copied working tree) the commit comes from ``$POSA_COMMIT``.
+(a copied working tree) the commit comes from ``$POSA_COMMIT``, which wins when set.
 """
 
 from __future__ import annotations
@@ -18,7 +18,10 @@ _PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "mujoco", "mu
 
 
 def git_commit() -> str:
-    """HEAD's hash, with ``-dirty`` when tracked files changed; else ``$POSA_COMMIT``."""
+    """``$POSA_COMMIT`` when set (a copied tree's .git may be stale), else HEAD's hash with
+    ``-dirty`` when tracked files changed."""
+    if os.environ.get("POSA_COMMIT"):
+        return os.environ["POSA_COMMIT"]
     try:
         run = lambda *a: subprocess.run(["git", *a], cwd=_ROOT, capture_output=True, text=True,  # noqa: E731
                                         timeout=10)
@@ -29,7 +32,7 @@ def git_commit() -> str:
             return sha + ("-dirty" if dirty else "")
     except Exception:  # noqa: BLE001 - no git binary
         pass
-    return os.environ.get("POSA_COMMIT", "unknown")
+    return "unknown"
 
 
 def versions() -> dict[str, str]:

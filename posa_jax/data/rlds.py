@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import contextlib
 import os
 import re
 import shutil
@@ -214,9 +215,10 @@ def write_episodes(episodes: Sequence[Mapping[str, Any]] | Iterable[Mapping[str,
         build_dir = os.path.join(tmp_root, "build")
         builder = PosaRLDSBuilder(name=name, version=version, spec=spec,
                                   split_episodes=split_eps, data_dir=build_dir)
-        builder.download_and_prepare(
-            download_dir=os.path.join(tmp_root, "downloads"),
-            download_config=tfds.download.DownloadConfig(max_examples_per_split=None))
+        with _in_memory_shuffle():
+            builder.download_and_prepare(
+                download_dir=os.path.join(tmp_root, "downloads"),
+                download_config=tfds.download.DownloadConfig(max_examples_per_split=None))
         built = os.path.join(build_dir, name, version)
         stat_split = "train" if "train" in split_eps else None
         stat_eps = split_eps[stat_split] if stat_split else source
@@ -230,6 +232,20 @@ def write_episodes(episodes: Sequence[Mapping[str, Any]] | Iterable[Mapping[str,
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return final
+
+
+@contextlib.contextmanager
+def _in_memory_shuffle():
+    """TFDS's writer buffers a split in memory up to 1 GB and beyond that spills it to bucket
+    files through ``tf.io.gfile``, i.e. TensorFlow, which the GPU machines lack. The episodes
+    are in host memory already, so the buffer limit is lifted while a dataset is written."""
+    from tensorflow_datasets.core import shuffle
+    old = shuffle.MAX_MEM_BUFFER_SIZE
+    shuffle.MAX_MEM_BUFFER_SIZE = max(old, 1 << 40)
+    try:
+        yield
+    finally:
+        shuffle.MAX_MEM_BUFFER_SIZE = old
 
 
 def _swap_in(built: str, final: str, tmp_root: str) -> None:
