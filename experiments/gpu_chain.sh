@@ -16,6 +16,10 @@ DATA=${DATA:-runs/data}
 RESULTS=${RESULTS:-$RUN/results}
 mkdir -p "$RESULTS"
 log() { echo "[chain $(date +%H:%M:%S)] $*"; }
+# Each stage logs to a file in $RESULTS (kept whole even when a limit kills the stage); the
+# console gets a digest: progress bars thinned to every 20th update, TFDS chatter dropped.
+show() { tr '\r' '\n' <"$1" | grep -v 'Generating\|Shuffling\|examples/s\|^\s*$' \
+  | awk '/step\/s|it\/s|s\/it/ {n++; if (n % 20) next} {print}' | tail -n 60; }
 name=$(python - "$CONFIG" ${GEN_ARGS:-} <<'PY'
 import importlib.util, sys
 spec = importlib.util.spec_from_file_location("c", sys.argv[1]); m = importlib.util.module_from_spec(spec)
@@ -29,15 +33,14 @@ name=${name##*$'\n'}  # the last line: imports may print before it
 if [ ! -d "$DATA/$name" ]; then
   log "generating $name into $DATA"
   python -m posa_jax.data.generate --config "$CONFIG" --config.data.dir="$DATA" ${GEN_ARGS:-} \
-    2>&1 | tr '\r' '\n' | grep -v '^demos\|demos:' ; [ "${PIPESTATUS[0]}" = 0 ] || exit 1
+    >"$RESULTS/generate.log" 2>&1; rc=$?; show "$RESULTS/generate.log"; [ $rc = 0 ] || exit 1
 else
   log "dataset $DATA/$name exists"
 fi
 log "training $RUN for at most ${TRAIN_SECONDS:-0} s"
 python -m posa_jax.train --config "$CONFIG" --workdir "$RUN" --config.data.dir="$DATA" \
-  --config.train.max_seconds="${TRAIN_SECONDS:-0}" ${TRAIN_ARGS:-} 2>&1 | tr '\r' '\n' \
-  | awk '/it\/s|s\/it/ {n++; if (n % 20) next} {print}'
-[ "${PIPESTATUS[0]}" = 0 ] || exit 1
+  --config.train.max_seconds="${TRAIN_SECONDS:-0}" ${TRAIN_ARGS:-} >"$RESULTS/train.log" 2>&1
+rc=$?; show "$RESULTS/train.log"; [ $rc = 0 ] || exit 1
 python - "$RUN" "$RESULTS" <<'PY'
 import json, os, sys
 from posa_jax import viz
@@ -48,6 +51,6 @@ PY
 if [ -n "${EVAL:-}" ]; then
   log "evaluating: $EVAL"
   python -m posa_jax.evaluate --config "$CONFIG" --checkpoint "$RUN" --output "$RESULTS/eval" \
-    $EVAL 2>&1 || exit 1
+    $EVAL >"$RESULTS/evaluate.log" 2>&1; rc=$?; show "$RESULTS/evaluate.log"; [ $rc = 0 ] || exit 1
 fi
 log "done"
