@@ -8,6 +8,11 @@
 # time limit (seconds: T_SIM, T_POLICY, T_CHAIN, T_TASKS) so one slow stage cannot starve the
 # rest; a stage that runs out keeps what it wrote. PACK=FILE keeps a .tgz of $R up to date. Run again on the same machine to continue
 # the training (it resumes) and re-evaluate.
+# Seen on an H200 (Dec 2026): the two benchmarks each need more than the 80 / 140 s defaults
+# (compiles), demo generation of 300 scenes takes about 45 s and writing them about 45 s. Two
+# calls fit better than one:
+#   T_CHAIN=0 T_TASKS=0 T_SIM=200 T_POLICY=330 bash experiments/gpu_results.sh
+#   T_SIM=0 T_POLICY=0 T_CHAIN=480 TRAIN_SECONDS=240 bash experiments/gpu_results.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 R=${RESULTS:-experiments/results/gpu}
@@ -29,9 +34,11 @@ export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS="--config.train.num_steps=
 --config.optim.total_steps=6000 --config.optim.warmup_steps=300 \
 --config.optim.anchor_warmup_steps=600 --config.train.checkpoint_every=500 \
 --config.train.val_every=500"
-TAIL=40 stage "${T_CHAIN:-300}" chain bash experiments/gpu_chain.sh
-cp "$(ls "$R"/grasp/eval/videos/*.gif 2>/dev/null | head -1)" "$R/grasp/" 2>/dev/null; pack
-[ -d runs/grasp/export ] && TAIL=30 stage "${T_TASKS:-60}" tasks python -m posa_jax.evaluate \
+if [ "${T_CHAIN:-300}" -gt 0 ]; then
+  TAIL=40 stage "${T_CHAIN:-300}" chain bash experiments/gpu_chain.sh
+  cp "$(ls "$R"/grasp/eval/videos/*.gif 2>/dev/null | head -1)" "$R/grasp/" 2>/dev/null; pack
+fi
+[ "${T_TASKS:-60}" -gt 0 ] && [ -d runs/grasp/export ] && TAIL=30 stage "${T_TASKS:-60}" tasks python -m posa_jax.evaluate \
   --config configs/sim_tasks.py --checkpoint runs/grasp --tasks ${TASKS:-place_side} \
   --trials 100 --combos all --output "$R/tasks"
 echo "[gpu] done in $SECONDS s"

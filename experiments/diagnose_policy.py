@@ -1,0 +1,108 @@
+"""Why does a policy fail closed loop? Offline chunk quality on demo frames and closed-loop motion.
+
+    python experiments/diagnose_policy.py --checkpoint runs/grasp --data-dir runs/data \
+        [--split val] [--episodes 5] [--scenes 4] [--out experiments/results/diagnose.json]
+
+Offline, for frames t = 0, 15, 30, ... of the first ``--episodes`` episodes of a split: the
+sampled 30-step chunk against the demo's actions (mean |error| of the joint targets, rad, with
+``--samples`` noise draws), the spread between draws, and the step-to-step change of the joint
+targets inside the chunk against the demo's own (jitter). Closed loop, on ``--scenes`` basic
+evaluation scenes per trained object: end-effector travel per control step (median over the
+episode) and the closest approach to the grasp point. The same numbers for the scripted expert
+are the reference. Writes JSON (with provenance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from posa_jax import evaluate as E  # noqa: E402
+from posa_jax.data import rlds  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
+from posa_jax.sim import objects  # noqa: E402
+from posa_jax.sim.env import GraspEnv  # noqa: E402
+
+JOINTS = slice(9, 16)  # joint targets in the 17-D action
+
+
+def offline(pol, params, tok, episodes, samples: int) -> dict:
+    fn = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[0])
+    err, spread, jit, demo_jit = [], [], [], []
+    for ep in episodes:
+        tokens = jnp.asarray(tok([ep["language_instruction"]]))
+        for t in range(0, len(ep["action"]) - 30, 15):
+            obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t],
+                                                    ep["wrist_image"][t]])[None]),
+                       state=jnp.asarray(ep["state"][t][None]))
+            demo = np.asarray(ep["action"][t:t + 30])[:, JOINTS]
+            draws = np.stack([np.asarray(fn(obs, tokens, jax.random.PRNGKey(i)))[0][:, JOINTS]
+                              for i in range(samples)])
+            err.append(np.abs(draws - demo).mean())
+            spread.append(draws.std(0).mean())
+            jit.append(np.abs(np.diff(draws, axis=1)).mean())
+            demo_jit.append(np.abs(np.diff(demo, axis=0)).mean())
+    return dict(frames=len(err), joint_error_rad=float(np.mean(err)),
+                spread_between_draws_rad=float(np.mean(spread)),
+                joint_change_per_step_rad=float(np.mean(jit)),
+                demo_joint_change_per_step_rad=float(np.mean(demo_jit)))
+
+
+def closed_loop(env, pol, params, tok, targets, scenes: int) -> dict:
+    sc, keys, names, _ = E.make_trials(env, "basic", scenes, targets)
+    tokens = jnp.asarray(tok([objects.instruction(n) for n in names]))
+    traj = jax.device_get(jax.jit(E.make_rollout(env, pol, int(env.cfg.episode_length)))(
+        params, keys, sc, tokens, jax.random.PRNGKey(0)))
+    m = E.episode_metrics(traj)
+    step = np.linalg.norm(np.diff(np.asarray(traj["ee"]), axis=0), axis=-1)
+    return dict(episodes=len(names), success_rate=float(m["success"].mean()),
+                median_ee_travel_per_step_m=float(np.median(step)),
+                mean_path_length_m=float(np.mean(m["path_length"])),
+                mean_reversals=float(np.mean(m["reversals"])),
+                closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data-dir", required=True)
+    ap.add_argument("--data-name", default=None)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--samples", type=int, default=4)
+    ap.add_argument("--scenes", type=int, default=4, help="closed-loop scenes per object")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    cfg, folder = E.load_checkpoint(a.checkpoint)
+    env = GraspEnv(cfg.sim)
+    pol, params, tok = E.build_learned(cfg, folder, env, int(cfg.eval.replan_every))
+    ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
+    eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
+    targets = tuple(cfg.get("eval", {}).get("objects", ())) or None
+    out = dict(provenance(), checkpoint=os.path.basename(os.path.normpath(a.checkpoint)),
+               relative_actions=bool(cfg.model.get("relative_actions", False)),
+               train_steps=int(cfg.train.num_steps), split=a.split,
+               offline=offline(pol, params, tok, eps, a.samples))
+    print(json.dumps(out["offline"]), flush=True)
+    out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
+    expert = E.resolve_policy("expert", env, 10)[1]
+    out["expert_closed_loop"] = closed_loop(env, expert, None, tok, targets, a.scenes)
+    print(json.dumps({k: out[k] for k in ("closed_loop", "expert_closed_loop")}), flush=True)
+    path = a.out or os.path.join(a.checkpoint, "diagnose.json")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(out, f, indent=1)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
