@@ -30,6 +30,7 @@ from posa_jax import evaluate as E  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim import objects  # noqa: E402
+from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
 JOINTS = slice(9, 16)  # joint targets in the 17-D action
@@ -40,7 +41,7 @@ def offline(pol, params, tok, episodes, samples: int) -> dict:
     err, spread, jit, demo_jit = [], [], [], []
     for ep in episodes:
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
-        for t in range(0, len(ep["action"]) - 30, 15):
+        for t in range(0, len(ep["action"]) - 29, 15):  # full 30-step demo chunks
             obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t],
                                                     ep["wrist_image"][t]])[None]),
                        state=jnp.asarray(ep["state"][t][None]))
@@ -83,8 +84,14 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     cfg, folder = E.load_checkpoint(a.checkpoint)
-    env = GraspEnv(cfg.sim)
-    pol, params, tok = E.build_learned(cfg, folder, env, int(cfg.eval.replan_every))
+    if "sim" in cfg:
+        sc = cfg.sim
+    else:  # a config without a sim section: the defaults at the model's image size
+        sc = sim_config()
+        sc.image_size = int(cfg.model.image_size)
+    env = GraspEnv(sc)
+    replan = int(cfg.get("eval", {}).get("replan_every", 10))
+    pol, params, tok = E.build_learned(cfg, folder, env, replan)
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
     targets = tuple(cfg.get("eval", {}).get("objects", ())) or None
@@ -94,7 +101,7 @@ def main(argv=None):
                offline=offline(pol, params, tok, eps, a.samples))
     print(json.dumps(out["offline"]), flush=True)
     out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
-    expert = E.resolve_policy("expert", env, 10)[1]
+    expert = E.resolve_policy("expert", env, replan)[1]
     out["expert_closed_loop"] = closed_loop(env, expert, None, tok, targets, a.scenes)
     print(json.dumps({k: out[k] for k in ("closed_loop", "expert_closed_loop")}), flush=True)
     path = a.out or os.path.join(a.checkpoint, "diagnose.json")

@@ -6,3 +6,30 @@ import os
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 import posa_jax  # noqa: E402,F401  (sets XLA_FLAGS for MJX on CPU)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A tiny-config run trained for 2 steps on 4 synthetic 32 px episodes (32 px matches the
+    simulator at image_size=32); its dataset is ``<run>/../data``."""
+    from posa_jax.data import rlds
+    from posa_jax.train import train
+    from tests.synthetic import make_episodes
+    from tests.test_policy import load_config
+    root = tmp_path_factory.mktemp("tiny_run")
+    data = root / "data"
+    rlds.write_episodes(make_episodes(4, length=30), str(data), splits={"train": 1.0})
+    cfg = load_config("tiny")
+    cfg.data.dir = str(data)
+    cfg.data.prefetch = 0
+    cfg.train.batch_size = 4
+    cfg.train.num_steps = 2
+    cfg.train.log_every = 1
+    cfg.optim.total_steps = 2
+    cfg.optim.warmup_steps = 1
+    summary = train(cfg, str(root / "run"), progress=False)
+    assert summary["finished"]
+    return str(root / "run")

@@ -1,40 +1,18 @@
 """notebooks/explore_anchors.ipynb runs top to bottom on the CPU (nbclient), against a tiny
-checkpoint this test trains for 2 steps on a small synthetic RLDS dataset (32 px, which matches
-the simulator defaults at image_size=32)."""
+checkpoint trained for 2 steps on a small synthetic RLDS dataset (``tiny_checkpoint`` in
+conftest.py)."""
 
 import pathlib
 
 import pytest
 
-from posa_jax.data import rlds
-from tests.synthetic import make_episodes
-from tests.test_policy import load_config
-
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "notebooks" / "explore_anchors.ipynb"
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    from posa_jax.train import train
-    root = tmp_path_factory.mktemp("notebook")
-    data = root / "data"
-    rlds.write_episodes(make_episodes(4, length=30), str(data), splits={"train": 1.0})
-    cfg = load_config("tiny")
-    cfg.data.dir = str(data)
-    cfg.data.prefetch = 0
-    cfg.train.batch_size = 4
-    cfg.train.num_steps = 2
-    cfg.train.log_every = 1
-    cfg.optim.total_steps = 2
-    cfg.optim.warmup_steps = 1
-    summary = train(cfg, str(root / "run"), progress=False)
-    assert summary["finished"]
-    return str(root / "run")
-
-
 @pytest.mark.slow
-def test_notebook_executes(checkpoint, monkeypatch):
+def test_notebook_executes(tiny_checkpoint, monkeypatch):
+    checkpoint = tiny_checkpoint
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
