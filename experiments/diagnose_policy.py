@@ -81,6 +81,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--samples", type=int, default=4)
     ap.add_argument("--scenes", type=int, default=4, help="closed-loop scenes per object")
+    ap.add_argument("--no-expert", action="store_true", help="skip the expert's closed loop")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     cfg, folder = E.load_checkpoint(a.checkpoint)
@@ -101,9 +102,11 @@ def main(argv=None):
                offline=offline(pol, params, tok, eps, a.samples))
     print(json.dumps(out["offline"]), flush=True)
     out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
-    expert = E.resolve_policy("expert", env, replan)[1]
-    out["expert_closed_loop"] = closed_loop(env, expert, None, tok, targets, a.scenes)
-    print(json.dumps({k: out[k] for k in ("closed_loop", "expert_closed_loop")}), flush=True)
+    if not a.no_expert:
+        expert = E.resolve_policy("expert", env, replan)[1]
+        out["expert_closed_loop"] = closed_loop(env, expert, None, tok, targets, a.scenes)
+    print(json.dumps({k: out[k] for k in ("closed_loop", "expert_closed_loop") if k in out}),
+          flush=True)
     path = a.out or os.path.join(a.checkpoint, "diagnose.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
