@@ -31,8 +31,8 @@ import numpy as np
 
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax import policies
-from posa_jax.provenance import provenance
 from posa_jax.models import policy as policy_lib
+from posa_jax.provenance import provenance
 from posa_jax.sim import objects, scene as scene_lib
 from posa_jax.sim.env import ACTION_DIM, STATE_DIM, GraspEnv
 from posa_jax.sim.expert import Expert
@@ -339,14 +339,11 @@ def main(argv=None):
             from posa_jax import task_eval
             names = [t.strip() for t in f.tasks.split(",") if t.strip()]
             task_eval.evaluate_tasks(cfg, f.checkpoint, names, trials, out, f.combos)
-            print(open(os.path.join(out, "results.md")).read())
-            print(f"[eval] results in {os.path.abspath(out)}")
-            return
-        conds = parse_conditions(f.conditions or cfg.eval.conditions)
-        res = evaluate(cfg, f.checkpoint, conds, trials, out, int(cfg.eval.videos))
+        else:
+            conds = parse_conditions(f.conditions or cfg.eval.conditions)
+            evaluate(cfg, f.checkpoint, conds, trials, out, int(cfg.eval.videos))
         print(open(os.path.join(out, "results.md")).read())
         print(f"[eval] results in {os.path.abspath(out)}")
-        del res
 
     app.run(_main, argv=argv)
 

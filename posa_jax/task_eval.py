@@ -18,12 +18,16 @@ is the last stage, as in the paper ("counted only when all stages are successful
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posa_jax.evaluate import wilson
+from posa_jax.evaluate import resolve_policy, wilson
+from posa_jax.provenance import provenance
 from posa_jax.sim import expert_multi, scene as scene_lib, tasks
 from posa_jax.sim.task_env import TaskEnv
 
@@ -163,13 +167,6 @@ def evaluate_tasks(config, checkpoints: list[str], task_names: list[str], trials
     ``random``. ``split``: which instruction combos ('eval' = the held-out ones, 'all').
     Seeds come from the task's evaluation block (``task_seeds``), never from generation.
     """
-    import json
-    import os
-    import time
-
-    from posa_jax.evaluate import resolve_policy
-    from posa_jax.provenance import provenance
-
     for name in task_names:
         tasks.get_task(name)  # unknown names fail before any compile
     replan = int(config.eval.replan_every)

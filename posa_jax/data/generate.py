@@ -146,12 +146,13 @@ def main(argv):
     from absl import flags
     config = flags.FLAGS.config
     gc = config.generate
-    if gc.get("data_dir") and not gc.get("overwrite", False):
+    if gc.get("data_dir"):  # fail before minutes of generation, not after
         from posa_jax.data import rlds
-        final = os.path.join(str(gc.data_dir), str(gc.name), rlds.DEFAULT_VERSION)
-        if os.path.exists(final):  # fail before minutes of generation, not after
-            raise SystemExit(f"{final} already exists; pick another --config.generate.name "
-                             f"(or data dir), or pass --config.generate.overwrite=True")
+        try:
+            rlds.check_writable(str(gc.data_dir), str(gc.name),
+                                overwrite=bool(gc.get("overwrite", False)))
+        except FileExistsError as err:
+            raise SystemExit(f"{err} (--config.generate.name / .overwrite=True)") from None
     episodes, summary = generate(config)
     print("summary: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                                  for k, v in summary.items()))

@@ -20,9 +20,9 @@ and swapped in only once complete.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-import contextlib
 import os
 import re
 import shutil
@@ -177,6 +177,17 @@ def assign_splits(num_episodes: int, splits: Mapping[str, float | Sequence[int]]
     return out
 
 
+def check_writable(data_dir: str, name: str = DEFAULT_NAME, version: str = DEFAULT_VERSION,
+                   overwrite: bool = False) -> str:
+    """The version folder a write would create; ``FileExistsError`` if it exists and
+    ``overwrite`` is False (callers check before spending minutes making episodes)."""
+    final = os.path.join(data_dir, name, version)
+    if os.path.exists(final) and not overwrite:
+        raise FileExistsError(f"{final} already exists; pass another name or version, or "
+                              f"overwrite=True to replace it")
+    return final
+
+
 def write_episodes(episodes: Sequence[Mapping[str, Any]] | Iterable[Mapping[str, Any]],
                    data_dir: str, name: str = DEFAULT_NAME,
                    splits: Mapping[str, float | Sequence[int]] | None = None, seed: int = 0,
@@ -193,10 +204,7 @@ def write_episodes(episodes: Sequence[Mapping[str, Any]] | Iterable[Mapping[str,
         raise ValueError(f"dataset name {name!r} must be lower snake_case (TFDS), e.g. "
                          f"{DEFAULT_NAME!r}")
     tfds.core.Version(version)  # raises ValueError on a malformed version
-    final = os.path.join(data_dir, name, version)
-    if os.path.exists(final) and not overwrite:
-        raise FileExistsError(f"{final} already exists; pass another name or version, or "
-                              f"overwrite=True to replace it")
+    final = check_writable(data_dir, name, version, overwrite)
     os.makedirs(data_dir, exist_ok=True)
     tmp_root = tempfile.mkdtemp(prefix=f".{name}-{version}-writing-", dir=data_dir)
     try:

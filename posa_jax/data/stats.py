@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from posa_jax import actions as actions_lib
+
 STD_FLOOR = 1e-3
 FORMAT = 1
 FIELDS = ("mean", "std", "min", "max", "q01", "q99")
@@ -49,7 +51,6 @@ def compute_stats(episodes: Sequence[Mapping[str, Any]], split: str = "train",
                   std_floor: float = STD_FLOOR, chunk: int = 30) -> dict:
     """Statistics of ``state`` [T, S] and ``action`` [T, A] over all steps of ``episodes``,
     and of the ``chunk``-step relative action chunks (``posa_jax.actions``)."""
-    from posa_jax import actions as actions_lib
     states = [np.asarray(episodes[i]["state"]) for i in range(len(episodes))]
     actions = [np.asarray(episodes[i]["action"]) for i in range(len(episodes))]
     if not states:
@@ -110,6 +111,11 @@ def require_relative(stats: Mapping[str, Any], where: str = "the dataset") -> No
                          f"posa_jax.data.rlds.write_episodes since relative action chunks "
                          f"exist); re-generate the dataset, or train with "
                          f"--config.model.relative_actions=False")
+
+
+def scale(stats: Mapping[str, Any], key: str) -> np.ndarray:
+    """The divisor ``normalize`` uses for ``key``: max(std, std_floor), float32 [D]."""
+    return _mean_scale(stats[key], stats.get("std_floor", STD_FLOOR))[1]
 
 
 def _mean_scale(entry: Mapping[str, Any], std_floor: float) -> tuple[np.ndarray, np.ndarray]:

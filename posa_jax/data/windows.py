@@ -68,22 +68,26 @@ def prepare_episode(ep: Mapping[str, Any], stats: Mapping[str, Any],
                     tokenizer: Callable[[Sequence[str]], np.ndarray],
                     relative: bool = False) -> dict[str, np.ndarray]:
     """An episode dict (arrays [T, ...]) -> what windows are cut from (normalised once;
-    ``relative``: raw state and actions are kept for relative chunks, see the module doc)."""
+    ``relative``: actions and the state reference are normalised with the ``relative_action``
+    statistics so a window only subtracts, see the module doc)."""
     ee_pos = np.asarray(ep["ee_pos"], np.float32)
     tokens = np.asarray(tokenizer([ep["language_instruction"]]))
     if tokens.ndim != 2 or tokens.shape[0] != 1:
         raise ValueError(f"tokenizer must map a list of 1 text to [1, L]; got {tokens.shape}")
-    extra = {}
+    state = np.asarray(ep["state"], np.float32)
+    action = np.asarray(ep["action"], np.float32)
     if relative:
+        # normalise(a[t+k] - ref(s_t)) = normalise(a[t+k]) - ref(s_t) / scale, both per episode
         stats_lib.require_relative(stats)
-        extra = {"raw_state": np.asarray(ep["state"], np.float32),
-                 "raw_action": np.asarray(ep["action"], np.float32),
-                 "relative_stats": stats}
-    return {**extra,
+        acts = {"action": stats_lib.normalize(action, stats, "relative_action"),
+                "reference": actions_lib.reference(state)
+                / stats_lib.scale(stats, "relative_action")}
+    else:
+        acts = {"action": stats_lib.normalize(action, stats, "action")}
+    return {**acts,
         "head_image": np.asarray(ep["head_image"], np.uint8),
         "wrist_image": np.asarray(ep["wrist_image"], np.uint8),
-        "state": stats_lib.normalize(np.asarray(ep["state"], np.float32), stats, "state"),
-        "action": stats_lib.normalize(np.asarray(ep["action"], np.float32), stats, "action"),
+        "state": stats_lib.normalize(state, stats, "state"),
         "ee_pos": ee_pos, "event": next_event_index(ep["gripper_closed"]),
         "cam_K": np.asarray(ep["cam_K"], np.float32),
         "cam_pose": np.asarray(ep["cam_pose"], np.float32),
@@ -98,15 +102,13 @@ def window_at(prep: Mapping[str, np.ndarray], t: int, chunk: int = CHUNK) -> dic
     idx, mask = chunk_indices(t, length, chunk)
     event = int(prep["event"][t])
     valid = event >= 0
-    if "raw_action" in prep:
-        rel = actions_lib.to_relative(prep["raw_action"][idx], prep["raw_state"][t])
-        acts = stats_lib.normalize(rel, prep["relative_stats"], "relative_action")
-    else:
-        acts = prep["action"][idx]
+    acts = prep["action"][idx]
+    if "reference" in prep:  # relative chunks (prepare_episode(relative=True))
+        acts = acts - prep["reference"][t]
     return {
         "images": np.stack([prep["head_image"][t], prep["wrist_image"][t]]),
         "state": prep["state"][t],
-        "actions": acts.astype(np.float32),
+        "actions": acts,
         "action_mask": mask,
         "tokens": prep["tokens"],
         "ee_pos": prep["ee_pos"][t],
