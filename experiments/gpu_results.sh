@@ -2,10 +2,11 @@
 # Every GPU number quoted in the README, in one run on one card (about 10 minutes):
 #   1. experiments/bench_sim.py     MJX physics steps/s at 1024 and 4096 envs
 #   2. experiments/bench_policy.py  paper config: encoders vs PyTorch, policy call, train step
+#      experiments/bench_train.py   sim_grasp: device step vs host data vs the training loop
 #   3. experiments/gpu_chain.sh     sim_grasp: demos -> RLDS -> training -> 5-condition eval
 #   4. posa_jax.evaluate --tasks    stage tables of that policy on the long-horizon/spatial tasks
 # Results go to $RESULTS (default experiments/results/gpu); logs beside them. Each stage has a
-# time limit (seconds: T_SIM, T_POLICY, T_CHAIN, T_TASKS) so one slow stage cannot starve the
+# time limit (seconds: T_SIM, T_POLICY, T_TRAIN, T_CHAIN, T_TASKS) so one slow stage cannot starve the
 # rest; a stage that runs out keeps what it wrote. PACK=FILE keeps a .tgz of $R up to date. Run again on the same machine to continue
 # the training (it resumes) and re-evaluate.
 # Seen on an H200 (Dec 2026): the two benchmarks each need more than the 80 / 140 s defaults
@@ -28,6 +29,8 @@ pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
   --control-steps 10 --demo-batch 0 --out "$R/bench_sim.json"
 [ "${T_POLICY:-140}" -gt 0 ] && stage "${T_POLICY:-140}" bench_policy \
   python experiments/bench_policy.py --repeats 20 --out "$R/bench_policy.json"
+[ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python experiments/bench_train.py \
+  --config configs/sim_grasp.py --out "$R/bench_train.json"
 export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL="--trials 100"
 export GEN_ARGS="--config.generate.demos_per_cell=2 --config.generate.batch_size=300"
 export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS="--config.train.num_steps=6000 \

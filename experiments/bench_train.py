@@ -1,0 +1,167 @@
+"""Where a training step's time goes, for one config: device step vs host data vs the real loop.
+
+    python experiments/bench_train.py --config configs/sim_grasp.py \
+        [--out experiments/results/bench_train.json] [--steps 200] [--quick]
+
+Writes a synthetic RLDS dataset of the config's shapes (``tests/synthetic.make_episodes``:
+episodes of the generator's format, drawn rather than simulated, so no MJX time is spent)
+through the real writer, opens it with the real loader, and measures, in this order:
+(a) compile time of the jitted train step and of the validation loss;
+(b) the train step alone on one batch already on the device (steps/s);
+(c) the loader alone: batches/s out of ``WindowLoader`` (its prefetch thread as configured),
+    and with the host->device copy;
+(d) the training loop as ``posa_jax.train`` runs it (next batch, copy, step, read the previous
+    step's loss), steps/s, and the share of the loop spent waiting for data.
+The slowest of (b) and (c) bounds (d); the JSON says which. ``--quick`` shrinks the run for a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
+
+import posa_jax  # noqa: E402,F401
+from posa_jax.models import policy as policy_lib  # noqa: E402
+from posa_jax.data import rlds  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
+from posa_jax.tokenizer import make_tokenizer  # noqa: E402
+from posa_jax.train import build_model_and_params, data_mesh, open_data, shard_batch  # noqa: E402
+from posa_jax.training import init_train_state, make_optimizer, make_train_step  # noqa: E402
+from tests.synthetic import make_episodes  # noqa: E402
+
+
+def load_config(path: str):
+    spec = importlib.util.spec_from_file_location("bench_config", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
+
+
+def rate(fn, seconds: float, min_calls: int = 3) -> tuple[float, int]:
+    """Calls fn() for about ``seconds`` (at least ``min_calls`` times); returns (calls/s, n)."""
+    n, t0 = 0, time.perf_counter()
+    while n < min_calls or time.perf_counter() - t0 < seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0), n
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="configs/sim_grasp.py")
+    ap.add_argument("--out", default="experiments/results/bench_train.json")
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--length", type=int, default=100, help="steps per synthetic episode")
+    ap.add_argument("--seconds", type=float, default=10.0, help="time per measurement")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    if args.quick:
+        args.episodes, args.length, args.seconds = 8, 40, 2.0
+        cfg.train.batch_size = 8
+    result = dict(config=args.config, batch_size=cfg.train.batch_size,
+                  image_size=cfg.model.image_size, provenance=provenance(), synthetic=dict(
+                      episodes=args.episodes, length=args.length))
+
+    def save():
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+
+    tmp = tempfile.mkdtemp(prefix="bench_train_")
+    t0 = time.perf_counter()
+    eps = make_episodes(args.episodes, args.length, cfg.model.image_size)
+    rlds.write_episodes(eps, tmp, cfg.data.name, splits={"train": 0.9, "val": 0.1})
+    del eps
+    result["dataset_seconds"] = time.perf_counter() - t0
+    cfg.data.dir = tmp
+    tokenizer = make_tokenizer(cfg)
+    _, loader = open_data(cfg, tokenizer, "train", True, cfg.train.batch_size)
+    mesh = data_mesh()
+    repl = NamedSharding(mesh, PartitionSpec())
+    data_sh = NamedSharding(mesh, PartitionSpec("data"))
+    model, params = build_model_and_params(cfg, tokenizer)
+    tx = make_optimizer(cfg.optim, params)
+    state = jax.device_put(init_train_state(params, tx, jax.random.PRNGKey(0)), repl)
+    step_fn = jax.jit(make_train_step(model, cfg, tx), in_shardings=(repl, data_sh),
+                      out_shardings=(repl, repl), donate_argnums=0)
+    it = iter(loader)
+    batch = shard_batch(next(it), data_sh)
+
+    # (a) compiles
+    t0 = time.perf_counter()
+    state, metrics = step_fn(state, batch)
+    jax.block_until_ready(metrics)
+    result["compile_train_step_s"] = time.perf_counter() - t0
+    val = jax.jit(lambda p, b: policy_lib.compute_loss(model, p, b, jax.random.PRNGKey(0))[0])
+    t0 = time.perf_counter()
+    jax.block_until_ready(val(state.params, batch))
+    result["compile_val_loss_s"] = time.perf_counter() - t0
+    save()
+    print(f"[bench_train] compile: step {result['compile_train_step_s']:.1f} s, "
+          f"val {result['compile_val_loss_s']:.1f} s", flush=True)
+
+    # (b) device step alone
+    box = {"state": state}
+
+    def device_step():
+        box["state"], m = step_fn(box["state"], batch)
+        return m
+
+    jax.block_until_ready(device_step())
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < args.seconds:
+        m = device_step()
+        n += 1
+    jax.block_until_ready(m)
+    result["device_step_per_s"] = n / (time.perf_counter() - t0)
+    save()
+    print(f"[bench_train] device step alone: {result['device_step_per_s']:.1f} steps/s", flush=True)
+
+    # (c) loader alone, then with the copy to the device
+    result["loader_batches_per_s"], _ = rate(lambda: next(it), args.seconds)
+    result["loader_copy_batches_per_s"], _ = rate(
+        lambda: jax.block_until_ready(shard_batch(next(it), data_sh)), args.seconds)
+    save()
+    print(f"[bench_train] loader: {result['loader_batches_per_s']:.1f} batches/s, with copy "
+          f"{result['loader_copy_batches_per_s']:.1f}", flush=True)
+
+    # (d) the training loop
+    waited, pending, n, t0 = 0.0, None, 0, time.perf_counter()
+    while time.perf_counter() - t0 < args.seconds:
+        w = time.perf_counter()
+        b = shard_batch(next(it), data_sh)
+        waited += time.perf_counter() - w
+        box["state"], m = step_fn(box["state"], b)
+        if pending is not None:
+            float(pending["loss"])
+        pending, n = m, n + 1
+    float(pending["loss"])
+    elapsed = time.perf_counter() - t0
+    result["loop_steps_per_s"] = n / elapsed
+    result["loop_data_wait_fraction"] = waited / elapsed
+    result["loop_samples_per_s"] = n * cfg.train.batch_size / elapsed
+    bound = min(result["device_step_per_s"], result["loader_copy_batches_per_s"])
+    result["bound_by"] = ("device" if bound == result["device_step_per_s"] else "host data")
+    loader.close()
+    save()
+    print(f"[bench_train] loop: {result['loop_steps_per_s']:.1f} steps/s "
+          f"({result['loop_samples_per_s']:.0f} samples/s), data wait "
+          f"{100 * result['loop_data_wait_fraction']:.0f}%; bound by {result['bound_by']}",
+          flush=True)
+    print(f"[bench_train] wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
