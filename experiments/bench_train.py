@@ -79,12 +79,19 @@ def main(argv=None):
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
 
+    start = time.perf_counter()
+
+    def log(msg):
+        print(f"[bench_train +{time.perf_counter() - start:.0f} s] {msg}")
+
     tmp = tempfile.mkdtemp(prefix="bench_train_")
     t0 = time.perf_counter()
     eps = make_episodes(args.episodes, args.length, cfg.model.image_size)
     rlds.write_episodes(eps, tmp, cfg.data.name, splits={"train": 0.9, "val": 0.1})
     del eps
     result["dataset_seconds"] = time.perf_counter() - t0
+    save()
+    log(f"synthetic dataset written ({result['dataset_seconds']:.1f} s)")
     cfg.data.dir = tmp
     tokenizer = make_tokenizer(cfg)
     _, loader = open_data(cfg, tokenizer, "train", True, cfg.train.batch_size)
@@ -98,19 +105,21 @@ def main(argv=None):
                       out_shardings=(repl, repl), donate_argnums=0)
     it = iter(loader)
     batch = shard_batch(next(it), data_sh)
+    log("model built, first batch on the device")
 
     # (a) compiles
     t0 = time.perf_counter()
     state, metrics = step_fn(state, batch)
     jax.block_until_ready(metrics)
     result["compile_train_step_s"] = time.perf_counter() - t0
+    save()
+    log(f"train step compiled ({result['compile_train_step_s']:.1f} s)")
     val = jax.jit(lambda p, b: policy_lib.compute_loss(model, p, b, jax.random.PRNGKey(0))[0])
     t0 = time.perf_counter()
     jax.block_until_ready(val(state.params, batch))
     result["compile_val_loss_s"] = time.perf_counter() - t0
     save()
-    print(f"[bench_train] compile: step {result['compile_train_step_s']:.1f} s, "
-          f"val {result['compile_val_loss_s']:.1f} s", flush=True)
+    log(f"val loss compiled ({result['compile_val_loss_s']:.1f} s)")
 
     # (b) device step alone
     box = {"state": state}
@@ -127,15 +136,15 @@ def main(argv=None):
     jax.block_until_ready(m)
     result["device_step_per_s"] = n / (time.perf_counter() - t0)
     save()
-    print(f"[bench_train] device step alone: {result['device_step_per_s']:.1f} steps/s", flush=True)
+    log(f"device step alone: {result['device_step_per_s']:.1f} steps/s")
 
     # (c) loader alone, then with the copy to the device
     result["loader_batches_per_s"], _ = rate(lambda: next(it), args.seconds)
     result["loader_copy_batches_per_s"], _ = rate(
         lambda: jax.block_until_ready(shard_batch(next(it), data_sh)), args.seconds)
     save()
-    print(f"[bench_train] loader: {result['loader_batches_per_s']:.1f} batches/s, with copy "
-          f"{result['loader_copy_batches_per_s']:.1f}", flush=True)
+    log(f"loader: {result['loader_batches_per_s']:.1f} batches/s, with copy "
+          f"{result['loader_copy_batches_per_s']:.1f}")
 
     # (d) the training loop
     waited, pending, n, t0 = 0.0, None, 0, time.perf_counter()
@@ -156,11 +165,10 @@ def main(argv=None):
     result["bound_by"] = ("device" if bound == result["device_step_per_s"] else "host data")
     loader.close()
     save()
-    print(f"[bench_train] loop: {result['loop_steps_per_s']:.1f} steps/s "
+    log(f"loop: {result['loop_steps_per_s']:.1f} steps/s "
           f"({result['loop_samples_per_s']:.0f} samples/s), data wait "
-          f"{100 * result['loop_data_wait_fraction']:.0f}%; bound by {result['bound_by']}",
-          flush=True)
-    print(f"[bench_train] wrote {args.out}")
+          f"{100 * result['loop_data_wait_fraction']:.0f}%; bound by {result['bound_by']}")
+    log(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
   python experiments/bench_policy.py --repeats 20 --out "$R/bench_policy.json"
 [ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python experiments/bench_train.py \
   --config configs/sim_grasp.py --out "$R/bench_train.json"
-export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL="--trials 100"
+export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL=${EVAL:---trials 100}
 export GEN_ARGS="--config.generate.demos_per_cell=2 --config.generate.batch_size=300"
 export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS="--config.train.num_steps=6000 \
 --config.optim.total_steps=6000 --config.optim.warmup_steps=300 \
