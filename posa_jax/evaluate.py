@@ -30,7 +30,7 @@ import ml_collections
 import numpy as np
 
 from posa_jax import checkpoint as ckpt_lib
-from posa_jax import policies
+from posa_jax import compile_cache, policies
 from posa_jax.models import policy as policy_lib
 from posa_jax.provenance import provenance
 from posa_jax.sim import objects, scene as scene_lib
@@ -330,6 +330,7 @@ def main(argv=None):
     def _main(_):
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+        compile_cache.enable()
         f = flags.FLAGS
         cfg = f.config
         trials = f.trials or int(cfg.eval.trials)

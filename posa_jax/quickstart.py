@@ -61,6 +61,8 @@ def main(argv=None):
     def _main(_):
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+        from posa_jax import compile_cache
+        compile_cache.enable()
         out = run(flags.FLAGS.config, flags.FLAGS.workdir)
         print("\n[quickstart] done in {:.0f} s".format(out["total_seconds"]))
         print(f"  dataset      {out['dataset']}")

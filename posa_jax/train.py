@@ -25,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from posa_jax import checkpoint as ckpt_lib
+from posa_jax import compile_cache
 from posa_jax.config import validate_config
 from posa_jax.data import rlds
 from posa_jax.data.windows import WindowLoader
@@ -136,7 +137,10 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     tx = make_optimizer(config.optim, params)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
-    state = jax.device_put(init_train_state(params, tx, jax.random.PRNGKey(config.seed)), repl)
+    # one compiled program for the optimizer state (eager, each of its hundreds of leaves costs
+    # a dispatch and, on a GPU, a small compile of its own)
+    state = jax.jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(config.seed)),
+                    out_shardings=repl)(params)
     step_fn = jax.jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
                       out_shardings=(repl, repl), donate_argnums=0)
 
@@ -246,6 +250,7 @@ def main(argv=None):
     def _main(_):
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+        compile_cache.enable()
         summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
         print(json.dumps(summary, indent=2))
 

@@ -1,11 +1,22 @@
-"""Shared test setup: import posa_jax first so its XLA CPU flag is set before JAX starts, and
-pick MuJoCo's off-screen GL backend before anything imports mujoco."""
+"""Shared test setup: import posa_jax first so its XLA CPU flag is set before JAX starts, pick
+MuJoCo's off-screen GL backend before anything imports mujoco, and give the session one fresh
+persistent compilation cache (the CLI subprocesses the tests start inherit it), so a program
+compiled by one test is loaded by the next instead of compiled again."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+_CACHE = tempfile.mkdtemp(prefix="posa_test_xla_")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+atexit.register(shutil.rmtree, _CACHE, True)
 
 import posa_jax  # noqa: E402,F401  (sets XLA_FLAGS for MJX on CPU)
+from posa_jax import compile_cache  # noqa: E402
+
+compile_cache.enable()
 
 
 import pytest  # noqa: E402

@@ -144,6 +144,8 @@ def save_episodes(episodes: list[dict], data_dir: str, name: str, overwrite: boo
 def main(argv):
     del argv
     from absl import flags
+    from posa_jax import compile_cache
+    compile_cache.enable()
     config = flags.FLAGS.config
     gc = config.generate
     if gc.get("data_dir"):  # fail before minutes of generation, not after
