@@ -6,14 +6,19 @@
 #   3. experiments/gpu_chain.sh     sim_grasp: demos -> RLDS -> training -> 5-condition eval
 #   4. posa_jax.evaluate --tasks    stage tables of that policy on the long-horizon/spatial tasks
 # Results go to $RESULTS (default experiments/results/gpu); logs beside them. Each stage has a
-# time limit (seconds: T_SIM, T_POLICY, T_TRAIN, T_CHAIN, T_TASKS) so one slow stage cannot starve the
-# rest; a stage that runs out keeps what it wrote. PACK=FILE keeps a .tgz of $R up to date. Run again on the same machine to continue
+# time limit (seconds: T_SIM, T_POLICY, T_TRAIN, T_CHAIN, T_TASKS) so one slow stage cannot
+# starve the rest; a stage that runs out keeps what it wrote. PACK=FILE keeps a .tgz of $R up to
+# date (a device call brings back only a few files). Run again on the same machine to continue
 # the training (it resumes) and re-evaluate.
-# Seen on an H200 (Dec 2026): the two benchmarks each need more than the 80 / 140 s defaults
-# (compiles), demo generation of 300 scenes takes about 45 s and writing them about 45 s. Two
-# calls fit better than one:
-#   T_CHAIN=0 T_TASKS=0 T_SIM=200 T_POLICY=330 bash experiments/gpu_results.sh
-#   T_SIM=0 T_POLICY=0 T_CHAIN=480 TRAIN_SECONDS=240 bash experiments/gpu_results.sh
+# Seen on one H100 (Dec 2026): pip install of the carried wheels ~15 s; bench_sim 158 s;
+# bench_policy needs more than 265 s (its encoder section alone took most of that); demo
+# generation of 300 scenes 55-60 s and writing them ~25 s; building the model ~1 min before
+# the optimizer state was compiled as one program (not re-measured since); the train step's
+# compile ~70 s, then 20-27 steps/s at batch 64; the first validation + checkpoint ~45 s; the
+# evaluation 58 s for 600 basic trials including its compile. Calls of at most 10 minutes:
+#   T_SIM=0 T_POLICY=0 T_TASKS=0 T_CHAIN=540 TRAIN_SECONDS=240 EVAL="--trials 17" \
+#     bash experiments/gpu_results.sh     # training of a few thousand steps + 5 x ~100 trials
+#   T_CHAIN=0 T_TASKS=0 T_SIM=0 T_TRAIN=150 T_POLICY=400 bash experiments/gpu_results.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 R=${RESULTS:-experiments/results/gpu}
@@ -35,8 +40,8 @@ export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL=${EVAL
 export GEN_ARGS="--config.generate.demos_per_cell=2 --config.generate.batch_size=300"
 export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS="--config.train.num_steps=6000 \
 --config.optim.total_steps=6000 --config.optim.warmup_steps=300 \
---config.optim.anchor_warmup_steps=600 --config.train.checkpoint_every=500 \
---config.train.val_every=500"
+--config.optim.anchor_warmup_steps=600 --config.train.checkpoint_every=1000 \
+--config.train.val_every=1000"
 if [ "${T_CHAIN:-300}" -gt 0 ]; then
   TAIL=40 stage "${T_CHAIN:-300}" chain bash experiments/gpu_chain.sh
   cp "$(ls "$R"/grasp/eval/videos/*.gif 2>/dev/null | head -1)" "$R/grasp/" 2>/dev/null; pack

@@ -25,7 +25,9 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
     """A tiny-config run trained for 2 steps on 4 synthetic 32 px episodes (32 px matches the
-    simulator at image_size=32); its dataset is ``<run>/../data``."""
+    simulator at image_size=32), with relative action chunks (as in the GPU configs) so the
+    loader, the statistics and ``LearnedPolicy`` run that path end to end; its dataset is
+    ``<run>/../data``."""
     from posa_jax.data import rlds
     from posa_jax.train import train
     from tests.synthetic import make_episodes
@@ -36,6 +38,7 @@ def tiny_checkpoint(tmp_path_factory):
     cfg = load_config("tiny")
     cfg.data.dir = str(data)
     cfg.data.prefetch = 0
+    cfg.model.relative_actions = True
     cfg.train.batch_size = 4
     cfg.train.num_steps = 2
     cfg.train.log_every = 1

@@ -28,4 +28,4 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert loop["episodes"] >= 1 and 0 <= loop["success_rate"] <= 1  # closed_loop function
     assert loop["median_ee_travel_per_step_m"] >= 0 and loop["mean_path_length_m"] >= 0
     assert loop["closest_to_grasp_point_m"] > 0 and "expert_closed_loop" not in res
-    assert res["commit"] and res["device"] and res["relative_actions"] is False
+    assert res["commit"] and res["device"] and res["relative_actions"] is True
