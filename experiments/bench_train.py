@@ -35,8 +35,9 @@ from posa_jax.models import policy as policy_lib  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
-from posa_jax.train import build_model_and_params, data_mesh, open_data, shard_batch  # noqa: E402
-from posa_jax.training import init_train_state, make_optimizer, make_train_step  # noqa: E402
+from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
+                             open_data, shard_batch)
+from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
 from tests.synthetic import make_episodes  # noqa: E402
 
 
@@ -97,14 +98,19 @@ def main(argv=None):
     mesh = data_mesh()
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
+    t0 = time.perf_counter()
     model, params = build_model_and_params(cfg, tokenizer)
+    result["init_params_s"] = time.perf_counter() - t0
+    log(f"params initialised ({result['init_params_s']:.1f} s, compile included)")
+    t0 = time.perf_counter()
     tx = make_optimizer(cfg.optim, params)
-    state = jax.device_put(init_train_state(params, tx, jax.random.PRNGKey(0)), repl)
+    state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl))
+    result["init_train_state_s"] = time.perf_counter() - t0
     step_fn = jax.jit(make_train_step(model, cfg, tx), in_shardings=(repl, data_sh),
                       out_shardings=(repl, repl), donate_argnums=0)
     it = iter(loader)
     batch = shard_batch(next(it), data_sh)
-    log("model built, first batch on the device")
+    log(f"train state built ({result['init_train_state_s']:.1f} s), first batch on the device")
 
     # (a) compiles
     t0 = time.perf_counter()

@@ -49,6 +49,14 @@ def shard_batch(batch: dict, sharding: NamedSharding) -> dict:
     return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
 
 
+def initial_state(params, tx, seed: int, sharding: NamedSharding):
+    """The step-0 TrainState, placed with ``sharding``. One compiled program: built eagerly,
+    each of the optimizer state's hundreds of leaves costs a dispatch and, on a GPU, a small
+    compile of its own."""
+    return jax.jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(seed)),
+                   out_shardings=sharding)(params)
+
+
 def build_model_and_params(config, tokenizer):
     """The policy, its random (or pretrained, see ``posa_jax.weights``) params."""
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
@@ -137,10 +145,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     tx = make_optimizer(config.optim, params)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
-    # one compiled program for the optimizer state (eager, each of its hundreds of leaves costs
-    # a dispatch and, on a GPU, a small compile of its own)
-    state = jax.jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(config.seed)),
-                    out_shardings=repl)(params)
+    state = initial_state(params, tx, config.seed, repl)
     step_fn = jax.jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
                       out_shardings=(repl, repl), donate_argnums=0)
 
