@@ -9,20 +9,13 @@ demos (``generate.task``), judged stage by stage on the held-out instruction com
 Another task: ``--config.generate.task=box_long --config.data.name=posa_sim_box_long``.
 """
 
-import importlib.util
 import os
 
-
-def _sim_grasp():
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sim_grasp.py")
-    spec = importlib.util.spec_from_file_location("posa_sim_grasp_config", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from posa_jax.config import load_config_file
 
 
 def get_config():
-    c = _sim_grasp().get_config()
+    c = load_config_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "sim_grasp.py"))
     c.generate.task = "place_side"
     c.generate.num_episodes = 600
     c.data.name = "posa_sim_place_side"

@@ -24,6 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
+from posa_jax.config import load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
@@ -44,13 +45,9 @@ def timed(fn, *args, repeats=30, warmup=3):
 
 
 def load_config(quick: bool):
-    import importlib.util
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs",
                         "tiny.py" if quick else "paper.py")
-    spec = importlib.util.spec_from_file_location("cfg", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
+    return load_config_file(path)
 
 
 def bench_encoders(config, attention_impl, repeats):

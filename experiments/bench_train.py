@@ -18,7 +18,6 @@ The slowest of (b) and (c) bounds (d); the JSON says which. ``--quick`` shrinks 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -32,6 +31,7 @@ from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
 from posa_jax.models import policy as policy_lib  # noqa: E402
+from posa_jax.config import load_config_file  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
@@ -39,13 +39,6 @@ from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  #
                              open_data, shard_batch)
 from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
 from tests.synthetic import make_episodes  # noqa: E402
-
-
-def load_config(path: str):
-    spec = importlib.util.spec_from_file_location("bench_config", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
 
 
 def rate(fn, seconds: float, min_calls: int = 3) -> tuple[float, int]:
@@ -66,7 +59,7 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=10.0, help="time per measurement")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
-    cfg = load_config(args.config)
+    cfg = load_config_file(args.config)
     if args.quick:
         args.episodes, args.length, args.seconds = 8, 40, 2.0
         cfg.train.batch_size = 8

@@ -17,7 +17,6 @@ so the same command, called again after a stop or a kill, goes on where it left 
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
 import math
 import os
@@ -30,6 +29,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 import posa_jax  # noqa: E402,F401  (XLA CPU flag before JAX starts)
+from posa_jax.config import load_config_file  # noqa: E402
 
 QUICK_CONFIG = os.path.join(ROOT, "configs", "quickstart.py")
 GPU_CONFIG = os.path.join(ROOT, "configs", "sim_grasp.py")
@@ -41,15 +41,6 @@ class OutOfTime(RuntimeError):
 
 
 # ----------------------------------------------------------------------------- configs
-def load_config_file(path: str):
-    """``get_config()`` of a config file (like ``--config path``)."""
-    spec = importlib.util.spec_from_file_location(
-        "cfg_" + os.path.basename(path).replace(".py", ""), path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
-
-
 def quick_overrides() -> dict:
     """CPU-sized changes on top of configs/quickstart.py: a handful of steps and trials."""
     return {"train.num_steps": 30, "train.checkpoint_every": 30, "train.val_every": 30,

@@ -1,7 +1,8 @@
 """JAX's persistent compilation cache for the command-line tools.
 
 The train step, the policy call, the MJX rollout and the parameter init each take tens of
-seconds to compile (an H100 host: about a minute each for ``configs/sim_grasp.py``). With the
+seconds to compile (``configs/sim_grasp.py``'s train step: about 70 s on an H100 host, 78 s on
+a 2-core CPU). With the
 cache on, a second process on the same machine with the same shapes (resuming a run, evaluating
 what was just trained, the next test) loads them instead. ``enable()`` turns it on in
 ``$JAX_COMPILATION_CACHE_DIR`` when that is set (the user's choice wins), else in

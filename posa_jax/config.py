@@ -19,6 +19,8 @@ schemas live with their modules and are merged in by the config files that use t
 from __future__ import annotations
 
 import difflib
+import importlib.util
+import os
 
 import ml_collections
 
@@ -43,6 +45,15 @@ def text_config(vocab_size: int, context_length: int, width: int, depth: int, nu
         vocab_size=vocab_size, context_length=context_length, width=width, depth=depth,
         num_heads=num_heads, mlp_dim=mlp_dim, embed_dim=embed_dim, eos_token_id=eos_token_id,
         layer_norm_eps=1e-5))
+
+
+def load_config_file(path: str) -> ml_collections.ConfigDict:
+    """``get_config()`` of a config file, as ``--config path`` loads it."""
+    spec = importlib.util.spec_from_file_location(
+        "posa_config_" + os.path.basename(str(path)).removesuffix(".py"), path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
 
 
 def base_config() -> ml_collections.ConfigDict:

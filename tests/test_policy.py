@@ -1,6 +1,5 @@
 """PosAPolicy and the train step on the `tiny` config: compile once, overfit, ablations, errors."""
 
-import importlib.util
 import pathlib
 
 import jax
@@ -9,7 +8,7 @@ import numpy as np
 import pytest
 
 from posa_jax import anchors
-from posa_jax.config import validate_config
+from posa_jax.config import load_config_file, validate_config
 from posa_jax.models import policy as P
 from posa_jax.tokenizer import ByteTokenizer
 from posa_jax.training import init_train_state, make_optimizer, make_train_step
@@ -19,10 +18,7 @@ CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
 
 
 def load_config(name):
-    spec = importlib.util.spec_from_file_location(name, CONFIGS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
+    return load_config_file(str(CONFIGS / f"{name}.py"))
 
 
 def build(config):
