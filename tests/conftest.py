@@ -47,3 +47,19 @@ def tiny_checkpoint(tmp_path_factory):
     summary = train(cfg, str(root / "run"), progress=False)
     assert summary["finished"]
     return str(root / "run")
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    """``tests.synthetic.rlds_episode`` 0..4: random images and floats, unicode text."""
+    from tests.synthetic import NUM_RLDS_EPISODES, rlds_episode
+    return [rlds_episode(i) for i in range(NUM_RLDS_EPISODES)]
+
+
+@pytest.fixture(scope="module")
+def written(episodes, tmp_path_factory):
+    """(data_dir, version folder) of ``episodes`` written as RLDS, 80/20 train/val."""
+    from posa_jax.data import rlds
+    data_dir = str(tmp_path_factory.mktemp("data"))
+    path = rlds.write_episodes(episodes, data_dir, splits={"train": 0.8, "val": 0.2}, seed=3)
+    return data_dir, path

@@ -7,8 +7,12 @@ those points with the same K and pose the anchor targets use, so an anchor head 
 
 from __future__ import annotations
 
+import json
+import os
+
 import numpy as np
 
+from posa_jax.data import rlds
 from posa_jax.tokenizer import ByteTokenizer
 
 INSTRUCTIONS = ("pick up the bread", "pick up the carrot")
@@ -114,3 +118,40 @@ def make_episodes(n: int, length: int = 40, size: int = 32, seed: int = 0) -> li
                                  "seed": e, "grid_cell": e % 25},
         })
     return episodes
+
+
+# ------------------------------------------------------------- RLDS round-trip episodes
+RLDS_SIZE = 16
+NUM_RLDS_EPISODES = 5
+
+
+def rlds_episode(i: int, length: int | None = None, size: int = RLDS_SIZE) -> dict:
+    """A synthetic episode: random images and floats, gripper closes at T/3, opens at 2T/3."""
+    rng = np.random.default_rng(100 + i)
+    length = 36 + 2 * i if length is None else length
+    closed = np.zeros((length,), bool)
+    closed[length // 3: 2 * length // 3] = True
+    steps = np.arange(length)
+
+    def normal(*shape):
+        return rng.normal(size=shape).astype(np.float32)
+
+    return {
+        "head_image": rng.integers(0, 256, (length, size, size, 3), dtype=np.uint8),
+        "wrist_image": rng.integers(0, 256, (length, size, size, 3), dtype=np.uint8),
+        "state": normal(length, 17) * 0.5 + 1.0, "ee_pos": normal(length, 3),
+        "gripper_closed": closed, "cam_K": normal(length, 2, 3, 3),
+        "cam_pose": normal(length, 2, 4, 4), "action": normal(length, 17) * 2.0 - 0.5,
+        "reward": (steps == length - 1).astype(np.float32),
+        "discount": np.linspace(1.0, 0.5, length, dtype=np.float32),
+        "is_first": steps == 0, "is_last": steps == length - 1,
+        "is_terminal": steps == length - 1,
+        "language_instruction": f"pick up the bottle ({i}) — ünïcode",
+        "episode_metadata": {"object": f"obj{i}", "condition": "basic", "seed": 7 * i,
+                             "grid_cell": i % 25}}
+
+
+def source_index(path) -> dict:
+    """Split -> the indices of the written episodes it holds (the writer's index file)."""
+    with open(os.path.join(path, rlds.EPISODES_FILE)) as f:
+        return json.load(f)["source_index"]
