@@ -30,13 +30,12 @@ import jax  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
-from posa_jax.models import policy as policy_lib  # noqa: E402
 from posa_jax.config import load_config_file  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
-                             open_data, shard_batch)
+                             make_val_loss, open_data, shard_batch)
 from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
 from tests.synthetic import make_episodes  # noqa: E402
 
@@ -112,9 +111,9 @@ def main(argv=None):
     result["compile_train_step_s"] = time.perf_counter() - t0
     save()
     log(f"train step compiled ({result['compile_train_step_s']:.1f} s)")
-    val = jax.jit(lambda p, b: policy_lib.compute_loss(model, p, b, jax.random.PRNGKey(0))[0])
+    val = make_val_loss(model)
     t0 = time.perf_counter()
-    jax.block_until_ready(val(state.params, batch))
+    jax.block_until_ready(val(state.params, batch, 0))
     result["compile_val_loss_s"] = time.perf_counter() - t0
     save()
     log(f"val loss compiled ({result['compile_val_loss_s']:.1f} s)")

@@ -110,6 +110,15 @@ class Scalars:
             self.wandb.finish()
 
 
+def make_val_loss(model):
+    """Jitted (params, batch, i) -> the batch's loss with the fixed rng key i (static)."""
+    def _val(params, batch, i):
+        loss, _ = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
+        return loss
+
+    return jax.jit(_val, static_argnums=2)
+
+
 def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> float:
     """Mean validation loss over the first ``num_batches`` batches (fixed order and rng)."""
     loader.load_state_dict({"epoch": 0, "index": 0})
@@ -149,11 +158,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     step_fn = jax.jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
                       out_shardings=(repl, repl), donate_argnums=0)
 
-    def _val(params, batch, i):
-        loss, _ = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
-        return loss
-
-    eval_fn = jax.jit(_val, static_argnums=2)
+    eval_fn = make_val_loss(model)
 
     ckpts = ckpt_lib.RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
     start = ckpts.latest_step() or 0
