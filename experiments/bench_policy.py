@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 
@@ -28,9 +29,69 @@ from posa_jax.config import load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.training import init_train_state, make_optimizer, make_train_step  # noqa: E402
+from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
+from posa_jax.train import data_mesh, initial_state  # noqa: E402
+from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12}  # dense bf16 tensor-core peak, SXM
+START = time.perf_counter()
+
+
+def log(msg):
+    print(f"[bench_policy +{time.perf_counter() - START:.0f} s] {msg}", flush=True)
+
+
+def host_params(init_fn, *args, seed: int = 0):
+    """Random parameters of ``init_fn(*args)``'s shapes, drawn with numpy on the host: weights
+    N(0, 0.02), norm scales 1, biases 0. Timing does not depend on the values; drawing them
+    this way skips compiling the (per-parameter RNG) init program."""
+    shapes = jax.eval_shape(init_fn, *args)
+    rng = np.random.default_rng(seed)
+
+    def draw(path, s):
+        name = str(path[-1]) if path else ""
+        if "scale" in name:
+            return jnp.ones(s.shape, s.dtype)
+        if "bias" in name:
+            return jnp.zeros(s.shape, s.dtype)
+        return jnp.asarray((0.02 * rng.standard_normal(s.shape)).astype(s.dtype))
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)
+
+
+LAUNCHING = re.compile(r"=.*\b(fusion|custom-call|dot|convolution)\(")
+WHILE_BODY = re.compile(r"\bwhile\(.*\bbody=%?([\w.\-]+)")
+
+
+def kernel_counts(compiled) -> dict[str, int]:
+    """Kernel-launching instructions (fusions, library calls, unfused dots) of the compiled
+    HLO: ``entry`` for the entry computation, ``loop:<name>`` for each while-loop body the entry
+    runs (once per iteration; e.g. the flow's Euler steps). Fused computations are one kernel of
+    their caller, so their insides are not counted."""
+    counts, bodies, name, entry = {}, [], None, None
+    for line in compiled.as_text().splitlines():
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):
+            name = line.split("(")[0].replace("ENTRY", "").strip().lstrip("%")
+            if line.startswith("ENTRY"):
+                entry = name
+            continue
+        if name and LAUNCHING.search(line):
+            counts[name] = counts.get(name, 0) + 1
+        m = WHILE_BODY.search(line) if name == entry else None
+        if m:
+            bodies.append(m.group(1))
+    out = {"entry": counts.get(entry, 0)}
+    out.update({f"loop:{b}": counts.get(b, 0) for b in bodies})
+    return out
+
+
+def program_stats(compiled, seconds: float) -> dict:
+    """XLA's counted FLOPs of one call, the achieved rate at ``seconds`` per call, kernels."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    return dict(flops=flops, achieved_tflops=flops / seconds / 1e12 if flops else None,
+                kernels=kernel_counts(compiled))
 
 
 def timed(fn, *args, repeats=30, warmup=3):
@@ -58,13 +119,17 @@ def bench_encoders(config, attention_impl, repeats):
         impl = attention_impl if dtype_name == "bf16" else "xla"
         clip = ViT(**config.model.clip_vision.to_dict() | {"attention_impl": impl}, dtype=dtype)
         dino = ViT(**config.model.dino.to_dict() | {"attention_impl": impl}, dtype=dtype)
-        pc = jax.jit(clip.init)(jax.random.key(0), x)
-        pd = jax.jit(dino.init)(jax.random.key(1), x)
+        pc = host_params(clip.init, jax.random.key(0), x)
+        pd = host_params(dino.init, jax.random.key(1), x, seed=1)
         fn = jax.jit(lambda a, b, im: (clip.apply(a, im)["patch_tokens"],
                                        dino.apply(b, im)["patch_tokens"]))
-        med, p90 = timed(fn, pc, pd, x, repeats=repeats)
+        compiled = fn.lower(pc, pd, x).compile()
+        log(f"encoders {dtype_name}: compiled")
+        med, p90 = timed(compiled, pc, pd, x, repeats=repeats)
         out[f"jax_{dtype_name}_ms"] = 1e3 * med
         out[f"jax_{dtype_name}_p90_ms"] = 1e3 * p90
+        out[f"jax_{dtype_name}_program"] = program_stats(compiled, med)
+        log(f"encoders {dtype_name}: {1e3 * med:.2f} ms")
     return out
 
 
@@ -99,6 +164,7 @@ def bench_torch_encoders(config, repeats):
                 torch.cuda.synchronize()
                 ts.append(time.perf_counter() - t0)
         out[f"torch_eager_{name}_ms"] = 1e3 * float(np.median(ts))
+        log(f"torch encoders {name}: {out[f'torch_eager_{name}_ms']:.2f} ms")
     del clip, dino
     torch.cuda.empty_cache()
     return out
@@ -153,23 +219,28 @@ def main():
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2)
 
+    log("encoders")
     res["encoders"] = bench_encoders(config, impl, repeats)
     res["encoders"].update(bench_torch_encoders(config, repeats) if not args.quick else {})
     print(json.dumps(res["encoders"]), flush=True)
     save()
 
     model = P.build_policy(config, [49406, 320, 49407])
-    params = jax.jit(lambda r: P.init_params(model, r))(jax.random.key(0))
+    params = host_params(lambda r: P.init_params(model, r), jax.random.key(0))
     res["params"] = int(sum(x.size for x in jax.tree.leaves(params)))
+    log(f"paper policy: {res['params']:,} parameters drawn")
     call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))
     res["policy_call"] = {}
     for b in (1, 32):
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
                if k in P.OBS_KEYS}
-        med, p90 = timed(call, params, obs, jax.random.key(1), repeats=repeats)
+        compiled = call.lower(params, obs, jax.random.key(1)).compile()
+        log(f"policy call batch {b}: compiled")
+        med, p90 = timed(compiled, params, obs, jax.random.key(1), repeats=repeats)
         res["policy_call"][f"batch{b}"] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
-                                               flow_steps=config.loss.flow_steps)
-        print(b, res["policy_call"][f"batch{b}"], flush=True)
+                                               flow_steps=config.loss.flow_steps,
+                                               program=program_stats(compiled, med))
+        log(f"policy call batch {b}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f})")
         save()
 
     tx = make_optimizer(config.optim, params)
@@ -177,13 +248,10 @@ def main():
     res["train_step"] = {}
     kind = next((k for k in PEAK_BF16 if k in dev.device_kind), None)
     for b in (8,) if args.quick else [int(x) for x in args.train_batches.split(",")]:
-        state = init_train_state(params, tx, jax.random.PRNGKey(0))
+        state = initial_state(params, tx, 0, NamedSharding(data_mesh(), PartitionSpec()))
         batch = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()}
-        lowered = step.lower(state, batch)
-        compiled = lowered.compile()
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list) else cost
-        flops = float(cost.get("flops", 0.0)) if cost else 0.0
+        compiled = step.lower(state, batch).compile()
+        log(f"train step batch {b}: compiled")
         state, _ = compiled(state, batch)
         jax.block_until_ready(state)
         ts = []
@@ -193,12 +261,15 @@ def main():
             jax.block_until_ready(metrics["loss"])
             ts.append(time.perf_counter() - t0)
         med = float(np.median(ts))
+        prog = program_stats(compiled, med)
         entry = dict(step_ms=1e3 * med, samples_per_s=b / med, images_per_s=2 * b / med,
-                     flops_per_step=flops, peak_bytes=peak_bytes())
-        if kind and flops:
-            entry["mfu"] = flops / med / PEAK_BF16[kind]
+                     flops_per_step=prog["flops"], peak_bytes=peak_bytes(),
+                     kernels=prog["kernels"])
+        if kind and prog["flops"]:
+            entry["mfu"] = prog["flops"] / med / PEAK_BF16[kind]
         res["train_step"][f"batch{b}"] = entry
-        print(b, entry, flush=True)
+        log(f"train step batch {b}: {1e3 * med:.1f} ms, {2 * b / med:.0f} images/s, "
+            f"MFU {entry.get('mfu')}")
         save()
         del state
     print(json.dumps(res, indent=2))

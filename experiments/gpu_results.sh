@@ -18,7 +18,7 @@
 # evaluation 58 s for 600 basic trials including its compile. Calls of at most 10 minutes:
 #   T_SIM=0 T_POLICY=0 T_TASKS=0 T_CHAIN=540 TRAIN_SECONDS=240 EVAL="--trials 17" \
 #     bash experiments/gpu_results.sh     # training of a few thousand steps + 5 x ~100 trials
-#   T_CHAIN=0 T_TASKS=0 T_SIM=0 T_TRAIN=150 T_POLICY=400 bash experiments/gpu_results.sh
+#   T_CHAIN=0 T_TASKS=0 T_SIM=0 T_POLICY=430 T_TRAIN=130 bash experiments/gpu_results.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 R=${RESULTS:-experiments/results/gpu}
