@@ -85,12 +85,19 @@ def kernel_counts(compiled) -> dict[str, int]:
     return out
 
 
-def program_stats(compiled, seconds: float) -> dict:
-    """XLA's counted FLOPs of one call, the achieved rate at ``seconds`` per call, kernels."""
-    cost = compiled.cost_analysis()
+def _flops(stage) -> float:
+    cost = stage.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
-    return dict(flops=flops, achieved_tflops=flops / seconds / 1e12 if flops else None,
+    return float(cost.get("flops", 0.0)) if cost else 0.0
+
+
+def program_stats(lowered, compiled, seconds: float) -> dict:
+    """FLOPs of one call as XLA counts them on the program before its GPU passes (``flops``;
+    the compiled program's own count, ``compiled_flops``, leaves out the dots that became
+    library calls), the achieved rate at ``seconds`` per call, and the kernel counts."""
+    flops = _flops(lowered)
+    return dict(flops=flops, compiled_flops=_flops(compiled),
+                achieved_tflops=flops / seconds / 1e12 if flops else None,
                 kernels=kernel_counts(compiled))
 
 
@@ -123,12 +130,13 @@ def bench_encoders(config, attention_impl, repeats):
         pd = host_params(dino.init, jax.random.key(1), x, seed=1)
         fn = jax.jit(lambda a, b, im: (clip.apply(a, im)["patch_tokens"],
                                        dino.apply(b, im)["patch_tokens"]))
-        compiled = fn.lower(pc, pd, x).compile()
+        lowered = fn.lower(pc, pd, x)
+        compiled = lowered.compile()
         log(f"encoders {dtype_name}: compiled")
         med, p90 = timed(compiled, pc, pd, x, repeats=repeats)
         out[f"jax_{dtype_name}_ms"] = 1e3 * med
         out[f"jax_{dtype_name}_p90_ms"] = 1e3 * p90
-        out[f"jax_{dtype_name}_program"] = program_stats(compiled, med)
+        out[f"jax_{dtype_name}_program"] = program_stats(lowered, compiled, med)
         log(f"encoders {dtype_name}: {1e3 * med:.2f} ms")
     return out
 
@@ -229,28 +237,31 @@ def main():
     params = host_params(lambda r: P.init_params(model, r), jax.random.key(0))
     res["params"] = int(sum(x.size for x in jax.tree.leaves(params)))
     log(f"paper policy: {res['params']:,} parameters drawn")
-    call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))
-    res["policy_call"] = {}
-    for b in (1, 32):
+    res["policy_call"], res["train_step"] = {}, {}
+
+    def policy_call(b: int, unroll: bool):
+        call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r, unroll=unroll))
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
                if k in P.OBS_KEYS}
-        compiled = call.lower(params, obs, jax.random.key(1)).compile()
-        log(f"policy call batch {b}: compiled")
+        lowered = call.lower(params, obs, jax.random.key(1))
+        compiled = lowered.compile()
+        name = f"batch{b}" + ("_unrolled" if unroll else "")
+        log(f"policy call {name}: compiled")
         med, p90 = timed(compiled, params, obs, jax.random.key(1), repeats=repeats)
-        res["policy_call"][f"batch{b}"] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
-                                               flow_steps=config.loss.flow_steps,
-                                               program=program_stats(compiled, med))
-        log(f"policy call batch {b}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f})")
-        save()
+        res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
+                                        flow_steps=config.loss.flow_steps, unrolled=unroll,
+                                        program=program_stats(lowered, compiled, med))
+        log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f})")
 
     tx = make_optimizer(config.optim, params)
     step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
-    res["train_step"] = {}
     kind = next((k for k in PEAK_BF16 if k in dev.device_kind), None)
-    for b in (8,) if args.quick else [int(x) for x in args.train_batches.split(",")]:
+
+    def train_step(b: int):
         state = initial_state(params, tx, 0, NamedSharding(data_mesh(), PartitionSpec()))
         batch = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()}
-        compiled = step.lower(state, batch).compile()
+        lowered = step.lower(state, batch)
+        compiled = lowered.compile()
         log(f"train step batch {b}: compiled")
         state, _ = compiled(state, batch)
         jax.block_until_ready(state)
@@ -261,17 +272,24 @@ def main():
             jax.block_until_ready(metrics["loss"])
             ts.append(time.perf_counter() - t0)
         med = float(np.median(ts))
-        prog = program_stats(compiled, med)
+        prog = program_stats(lowered, compiled, med)
         entry = dict(step_ms=1e3 * med, samples_per_s=b / med, images_per_s=2 * b / med,
-                     flops_per_step=prog["flops"], peak_bytes=peak_bytes(),
-                     kernels=prog["kernels"])
+                     flops_per_step=prog["flops"], compiled_flops=prog["compiled_flops"],
+                     peak_bytes=peak_bytes(), kernels=prog["kernels"])
         if kind and prog["flops"]:
             entry["mfu"] = prog["flops"] / med / PEAK_BF16[kind]
         res["train_step"][f"batch{b}"] = entry
         log(f"train step batch {b}: {1e3 * med:.1f} ms, {2 * b / med:.0f} images/s, "
             f"MFU {entry.get('mfu')}")
+
+    # the issue's targets first (batch-1 call, batch-64 step), then the rest
+    train_batches = [8] if args.quick else [int(x) for x in args.train_batches.split(",")]
+    jobs = [lambda: policy_call(1, False), lambda: train_step(train_batches[0]),
+            lambda: policy_call(1, True), lambda: policy_call(32, False)]
+    jobs += [lambda b=b: train_step(b) for b in train_batches[1:]]
+    for job in jobs:
+        job()
         save()
-        del state
     print(json.dumps(res, indent=2))
 
 

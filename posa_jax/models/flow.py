@@ -132,13 +132,15 @@ class FlowTransformer(nn.Module):
 
 
 def euler_sample(velocity_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
-                 z0: jnp.ndarray, num_steps: int) -> jnp.ndarray:
+                 z0: jnp.ndarray, num_steps: int, unroll: bool = False) -> jnp.ndarray:
     """Integrate dx/dtau = velocity_fn(x, tau) from tau = 0 (x = z0) to tau = 1 with
-    ``num_steps`` equal Euler steps. z0 [B, ...]; velocity_fn gets tau [B]. Returns x_1."""
+    ``num_steps`` equal Euler steps. z0 [B, ...]; velocity_fn gets tau [B]. Returns x_1.
+    ``unroll``: the steps as straight-line code instead of a loop (same numbers; a longer
+    compile, one program without a loop for the GPU to launch)."""
     dt = 1.0 / num_steps
 
     def body(k, x):
         tau = jnp.full((x.shape[0],), k * dt, jnp.float32)
         return x + dt * velocity_fn(x, tau).astype(x.dtype)
 
-    return jax.lax.fori_loop(0, num_steps, body, z0)
+    return jax.lax.fori_loop(0, num_steps, body, z0, unroll=bool(unroll) or None)

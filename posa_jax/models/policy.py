@@ -293,9 +293,11 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
 
 
 def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
-                   num_steps: int | None = None, return_encoding: bool = False):
+                   num_steps: int | None = None, return_encoding: bool = False,
+                   unroll: bool = False):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
-    (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``).
+    (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``),
+    unrolled into straight-line code with ``unroll`` (``euler_sample``).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
     validate_inputs(model.config, obs, OBS_KEYS)
     m = model.config.model
@@ -308,5 +310,5 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     def velocity(x, tau):
         return model.apply(variables, x, tau, obs_tokens, method=PosAPolicy.velocity)
 
-    actions = euler_sample(velocity, z0, steps)
+    actions = euler_sample(velocity, z0, steps, unroll)
     return (actions, enc) if return_encoding else actions

@@ -21,11 +21,16 @@ and DINOv2. transformers 5 passes the target ``size`` directly; the original DIN
 float32 on the parameters, whatever the compute dtype.
 
 Attention goes through ``jax.nn.dot_product_attention``; ``attention_impl`` (None = XLA, or
-'cudnn') picks the kernel without touching the parameters.
+'cudnn') picks the kernel without touching the parameters. cuDNN's fused kernel does not take
+every shape (its training path refuses the odd lengths of a ViT, 197 or 257 tokens, on the
+H100's jax 0.11): ``attend`` then retries with the sequence zero-padded to a multiple of 64
+and the padding masked out of the keys, and if cuDNN refuses that too, runs XLA's attention,
+with a warning naming the shape either way.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -96,6 +101,48 @@ def resize_pos_embedding(pos: jax.Array, src_grid: tuple[int, int],
     return out.reshape(dst_grid[0] * dst_grid[1], -1).astype(pos.dtype)
 
 
+def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 64):
+    """Attention over [B, N, H, Dh] with N zero-padded up to a multiple of ``multiple``; the
+    padded keys are masked (``key_value_seq_lengths``), the padded queries dropped."""
+    b, n = q.shape[:2]
+    pad = -n % multiple
+    widths = ((0, 0), (0, pad), (0, 0), (0, 0))
+    q, k, v = (jnp.pad(t, widths) for t in (q, k, v))
+    lengths = jnp.full((b,), n, jnp.int32)
+    o = jax.nn.dot_product_attention(q, k, v, is_causal=causal, key_value_seq_lengths=lengths,
+                                     implementation=impl)
+    return o[:, :n]
+
+
+def attend(q, k, v, causal: bool, impl: str | None):
+    """Multi-head attention [B, N, H, Dh] x3 -> [B, N, H, Dh] with kernel ``impl`` (None: XLA).
+    For 'cudnn', shapes cuDNN refuses go to the padded variant, then to XLA (see module doc)."""
+    if impl != "cudnn":
+        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
+    try:
+        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
+    except NotImplementedError as err:
+        first = err
+    try:
+        o = _padded_attention(q, k, v, causal, impl)
+        _warn_once(f"cuDNN attention refused {q.shape} ({first}); using it on the sequence "
+                   f"padded to a multiple of 64")
+        return o
+    except NotImplementedError as err:
+        _warn_once(f"cuDNN attention refused {q.shape} ({first}) and its padded variant "
+                   f"({err}); using XLA's attention")
+        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=None)
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(msg: str) -> None:
+    if msg not in _WARNED:
+        _WARNED.add(msg)
+        warnings.warn(msg, stacklevel=3)
+
+
 class Attention(nn.Module):
     """Multi-head self-attention with biased q/k/v/out projections. [B, N, D] -> [B, N, D]."""
 
@@ -113,8 +160,7 @@ class Attention(nn.Module):
         q = heads(nn.Dense(d, dtype=self.dtype, name="q")(x))
         k = heads(nn.Dense(d, dtype=self.dtype, name="k")(x))
         v = heads(nn.Dense(d, dtype=self.dtype, name="v")(x))
-        o = jax.nn.dot_product_attention(q, k, v, is_causal=self.causal,
-                                         implementation=self.attention_impl)
+        o = attend(q, k, v, self.causal, self.attention_impl)
         return nn.Dense(d, dtype=self.dtype, name="out")(o.reshape(b, n, d))
 
 
