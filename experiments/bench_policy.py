@@ -210,6 +210,8 @@ def main():
     ap.add_argument("--attention", default="cudnn", help="bf16 attention implementation")
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
+                    "train, call1_unrolled, call32, train_rest (default: all, in that order)")
     args = ap.parse_args()
     repeats = 5 if args.quick else args.repeats
     config = load_config(args.quick)
@@ -227,11 +229,14 @@ def main():
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2)
 
-    log("encoders")
-    res["encoders"] = bench_encoders(config, impl, repeats)
-    res["encoders"].update(bench_torch_encoders(config, repeats) if not args.quick else {})
-    print(json.dumps(res["encoders"]), flush=True)
-    save()
+    only = {x.strip() for x in args.only.split(",") if x.strip()}
+    wanted = lambda name: not only or name in only  # noqa: E731
+    if wanted("encoders"):
+        log("encoders")
+        res["encoders"] = bench_encoders(config, impl, repeats)
+        res["encoders"].update(bench_torch_encoders(config, repeats) if not args.quick else {})
+        print(json.dumps(res["encoders"]), flush=True)
+        save()
 
     model = P.build_policy(config, [49406, 320, 49407])
     params = host_params(lambda r: P.init_params(model, r), jax.random.key(0))
@@ -284,12 +289,15 @@ def main():
 
     # the targets first (batch-1 call, batch-64 step), then the rest
     train_batches = [8] if args.quick else [int(x) for x in args.train_batches.split(",")]
-    jobs = [lambda: policy_call(1, False), lambda: train_step(train_batches[0]),
-            lambda: policy_call(1, True), lambda: policy_call(32, False)]
-    jobs += [lambda b=b: train_step(b) for b in train_batches[1:]]
-    for job in jobs:
-        job()
-        save()
+    jobs = [("call1", lambda: policy_call(1, False)),
+            ("train", lambda: train_step(train_batches[0])),
+            ("call1_unrolled", lambda: policy_call(1, True)),
+            ("call32", lambda: policy_call(32, False))]
+    jobs += [("train_rest", lambda b=b: train_step(b)) for b in train_batches[1:]]
+    for name, job in jobs:
+        if wanted(name):
+            job()
+            save()
     print(json.dumps(res, indent=2))
 
 
