@@ -9,7 +9,11 @@ sampled 30-step chunk against the demo's actions (mean |error| of the joint targ
 targets inside the chunk against the demo's own (jitter). Closed loop, on ``--scenes`` basic
 evaluation scenes per trained object: end-effector travel per control step (median over the
 episode) and the closest approach to the grasp point. The same numbers for the scripted expert
-are the reference. Writes JSON (with provenance).
+are the reference. Anchor maps on the same demo frames (``anchors``): for the task and the
+end-effector map, how far the predicted map's peak lies from the supervised target's peak (in
+patches), how often it is within 1.5 patches, the map's value at the target peak against its
+mean, and the mean of the combined map that multiplies the DINOv2 tokens (near 0: the flow
+transformer sees almost no visual features). Writes JSON (with provenance).
 """
 
 from __future__ import annotations
@@ -26,7 +30,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from posa_jax import anchors as anchors_lib  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
+from posa_jax.data import windows  # noqa: E402
+from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim import objects  # noqa: E402
@@ -56,6 +63,56 @@ def offline(pol, params, tok, episodes, samples: int) -> dict:
                 spread_between_draws_rad=float(np.mean(spread)),
                 joint_change_per_step_rad=float(np.mean(jit)),
                 demo_joint_change_per_step_rad=float(np.mean(demo_jit)))
+
+
+def anchor_scores(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> dict:
+    """pred, target [F, C, gh, gw] maps in [0, 1], valid [F, C] bool -> peak error (patches,
+    mean), hit rate (peak within 1.5 patches), mean predicted value at the target's peak and
+    over the whole map, over the valid (frame, camera) pairs."""
+    f, c, gh, gw = pred.shape
+    p, t = pred.reshape(f * c, -1), target.reshape(f * c, -1)
+    keep = np.asarray(valid, bool).reshape(-1)
+    if not keep.any():
+        return dict(pairs=0)
+    p, t = p[keep], t[keep]
+    pi, ti = p.argmax(-1), t.argmax(-1)
+    err = np.hypot(pi // gw - ti // gw, pi % gw - ti % gw)
+    return dict(pairs=int(keep.sum()), peak_error_patches=float(err.mean()),
+                hit_rate=float((err <= 1.5).mean()),
+                value_at_target=float(p[np.arange(len(ti)), ti].mean()),
+                map_mean=float(p.mean()))
+
+
+def anchor_quality(pol, params, tok, episodes, refine: str) -> dict:
+    """The policy's anchor maps on demo frames t = 0, 15, 30, ... against their targets."""
+    m = pol.model.config.model
+    grid = (m.image_size // m.clip_vision.patch_size,) * 2
+    hw = (m.image_size, m.image_size)
+    fn = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[1])
+    preds, targs, refine_means = {"task": [], "end": []}, {"task": [], "end": []}, []
+    valid = {"task": [], "end": []}
+    for ep in episodes:
+        tokens = jnp.asarray(tok([ep["language_instruction"]]))
+        event = windows.next_event_index(np.asarray(ep["gripper_closed"]))
+        ee = np.asarray(ep["ee_pos"], np.float32)
+        for t in range(0, len(ep["action"]), 15):
+            obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t],
+                                                    ep["wrist_image"][t]])[None]),
+                       state=jnp.asarray(ep["state"][t][None]))
+            maps = np.asarray(fn(obs, tokens, jax.random.PRNGKey(0)))[0]   # [Q, C, N]
+            refine_means.append(float(np.asarray(combine_maps(maps[None], refine)).mean()))
+            tgt = anchors_lib.anchor_targets(
+                ee[t][None], ee[max(int(event[t]), 0)][None], np.array([event[t] >= 0]),
+                np.asarray(ep["cam_K"][t])[None], np.asarray(ep["cam_pose"][t])[None], hw, grid)
+            for q, name in enumerate(("task", "end")[:maps.shape[0]]):
+                preds[name].append(maps[q].reshape(maps.shape[1], *grid))
+                targs[name].append(np.asarray(tgt[name])[0])
+                valid[name].append(np.asarray(tgt[f"{name}_valid"])[0])
+    out = {name: anchor_scores(np.stack(preds[name]), np.stack(targs[name]),
+                               np.stack(valid[name])) for name in preds if preds[name]}
+    out["refine_weight_mean"] = float(np.mean(refine_means))
+    out["refine"] = refine
+    return out
 
 
 def closed_loop(env, pol, params, tok, targets, scenes: int) -> dict:
@@ -101,6 +158,8 @@ def main(argv=None):
                train_steps=int(cfg.train.num_steps), split=a.split,
                offline=offline(pol, params, tok, eps, a.samples))
     print(json.dumps(out["offline"]), flush=True)
+    out["anchors"] = anchor_quality(pol, params, tok, eps, cfg.model.refine)
+    print(json.dumps(out["anchors"]), flush=True)
     out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
     if not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]

@@ -11,14 +11,17 @@
 # date (a device call brings back only a few files). Run again on the same machine to continue
 # the training (it resumes) and re-evaluate.
 # Seen on one H100 (Dec 2026): pip install of the carried wheels ~15 s; bench_sim 158 s;
-# bench_policy needs more than 265 s (its encoder section alone took most of that); demo
-# generation of 300 scenes 55-60 s and writing them ~25 s; building the model ~1 min before
-# the optimizer state was compiled as one program (not re-measured since); the train step's
-# compile ~70 s, then 20-27 steps/s at batch 64; the first validation + checkpoint ~45 s; the
-# evaluation 58 s for 600 basic trials including its compile. Calls of at most 10 minutes:
-#   T_SIM=0 T_POLICY=0 T_TASKS=0 T_CHAIN=540 TRAIN_SECONDS=240 EVAL="--trials 17" \
-#     bash experiments/gpu_results.sh     # training of a few thousand steps + 5 x ~100 trials
-#   T_CHAIN=0 T_TASKS=0 T_SIM=0 T_POLICY=430 T_TRAIN=130 bash experiments/gpu_results.sh
+# bench_policy: encoders (ours + PyTorch, bf16 + fp32) 47 s, the paper policy's batch-1 and
+# batch-32 calls compile in ~20 s each; bench_train: parameter init 56 s (its compile), train
+# step compile 58 s, so T_TRAIN needs more than ~180 s to reach its throughput phases.
+# On one H200 (a7d1941): 300 demos generated in 32 s, training 33 s to its first step then
+# 45-59 steps/s at batch 64 (6000 steps in 185 s, the first validation + checkpoint ~27 s), the
+# 5-condition evaluation 69 s of rollouts (two compiles: basic and unseen_objects) and 187 s
+# for the whole evaluate command; the chain 461 s. Calls of at most 10 minutes:
+#   T_SIM=0 T_POLICY=0 T_TASKS=0 T_CHAIN=560 TRAIN_SECONDS=250 EVAL="--trials 34" \
+#     bash experiments/gpu_results.sh     # up to 6000 steps + 5 conditions x >= 100 trials
+#   T_SIM=0 T_CHAIN=0 T_TASKS=0 T_POLICY=400 POLICY_ARGS="--only call1,train,call1_unrolled" \
+#     bash experiments/gpu_results.sh     # the paper config's call and train step
 set -uo pipefail
 cd "$(dirname "$0")/.."
 R=${RESULTS:-experiments/results/gpu}
@@ -33,7 +36,7 @@ pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
 [ "${T_SIM:-80}" -gt 0 ] && stage "${T_SIM:-80}" bench_sim python experiments/bench_sim.py \
   --control-steps 10 --demo-batch 0 --out "$R/bench_sim.json"
 [ "${T_POLICY:-140}" -gt 0 ] && stage "${T_POLICY:-140}" bench_policy \
-  python experiments/bench_policy.py --repeats 20 --out "$R/bench_policy.json"
+  python experiments/bench_policy.py --repeats 20 ${POLICY_ARGS:-} --out "$R/bench_policy.json"
 [ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python experiments/bench_train.py \
   --config configs/sim_grasp.py --out "$R/bench_train.json"
 export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL=${EVAL:---trials 100}

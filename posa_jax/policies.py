@@ -36,6 +36,22 @@ def observe_batch(env, env_states) -> dict:
     return obs
 
 
+def decode_chunk(acts, state, stats: dict, relative: bool):
+    """The network's normalised chunk [..., T, A] -> raw actions the env executes [..., T, A]:
+    unnormalised (``relative_action`` statistics, then added to ``reference(state)`` of the raw
+    observed state [..., 17], when ``relative``; else the ``action`` statistics), the gripper
+    command thresholded at 0.5. The inverse of what the loader does to a demo's chunk."""
+    if relative:
+        raw = actions_lib.to_absolute(stats_lib.unnormalize(acts, stats, "relative_action"),
+                                      state)
+    else:
+        raw = stats_lib.unnormalize(acts, stats, "action")
+    # the demos' gripper command is binary (open 0 / closed 1): a sampled 0.6 would half-
+    # close the fingers, so it is thresholded as openpi / Octo do
+    grip = (raw[..., -1:] > 0.5).astype(raw.dtype)
+    return jnp.concatenate([raw[..., :-1], grip], axis=-1)
+
+
 class LearnedPolicy:
     def __init__(self, env, model: policy_lib.PosAPolicy, stats: dict, replan_every: int = 10,
                  flow_steps: int | None = None):
@@ -56,15 +72,7 @@ class LearnedPolicy:
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,
                                               return_encoding=True)
         maps = jax.nn.sigmoid(enc["anchor_logits"])
-        if self.relative:
-            raw = actions_lib.to_absolute(
-                stats_lib.unnormalize(acts, self.stats, "relative_action"), obs["state"])
-        else:
-            raw = stats_lib.unnormalize(acts, self.stats, "action")
-        # the demos' gripper command is binary (open 0 / closed 1): a sampled 0.6 would half-
-        # close the fingers, so it is thresholded as openpi / Octo do
-        grip = (raw[..., -1:] > 0.5).astype(raw.dtype)
-        return jnp.concatenate([raw[..., :-1], grip], axis=-1), maps
+        return decode_chunk(acts, obs["state"], self.stats, self.relative), maps
 
     def init(self, params, rng, env_states, tokens):
         b = tokens.shape[0]

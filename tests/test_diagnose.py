@@ -5,17 +5,41 @@ import importlib.util
 import json
 import pathlib
 
+import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
-def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_path):
+def load_module():
     spec = importlib.util.spec_from_file_location("diagnose_policy",
                                                   ROOT / "experiments" / "diagnose_policy.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_anchor_scores_closed_form():
+    """A map equal to its target scores peak error 0 and hit rate 1; a peak moved by (3, 4)
+    patches scores 5 and 0; invalid pairs are left out."""
+    mod = load_module()
+    target = np.zeros((2, 1, 6, 6))
+    target[0, 0, 1, 1] = target[1, 0, 2, 2] = 1.0
+    moved = np.zeros_like(target)
+    moved[0, 0, 4, 5] = 0.5
+    moved[1, 0, 2, 2] = 0.9           # frame 1 is invalid: not counted
+    valid = np.array([[True], [False]])
+    same = mod.anchor_scores(target, target, valid)
+    assert same["pairs"] == 1 and same["peak_error_patches"] == 0 and same["hit_rate"] == 1
+    off = mod.anchor_scores(moved, target, valid)
+    assert off["peak_error_patches"] == 5.0 and off["hit_rate"] == 0
+    assert off["value_at_target"] == 0 and np.isclose(off["map_mean"], 0.5 / 36)
+    assert mod.anchor_scores(moved, target, np.zeros((2, 1), bool)) == {"pairs": 0}
+
+
+@pytest.mark.slow
+def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_path):
+    mod = load_module()
     out = tmp_path / "diag.json"
     data = pathlib.Path(tiny_checkpoint).parent / "data"
     mod.main(["--checkpoint", tiny_checkpoint, "--data-dir", str(data), "--split", "train",
@@ -29,3 +53,6 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert loop["median_ee_travel_per_step_m"] >= 0 and loop["mean_path_length_m"] >= 0
     assert loop["closest_to_grasp_point_m"] > 0 and "expert_closed_loop" not in res
     assert res["commit"] and res["device"] and res["relative_actions"] is True
+    anc = res["anchors"]
+    assert 0 <= anc["refine_weight_mean"] <= 1 and anc["refine"]
+    assert anc["end"]["pairs"] >= 1 and 0 <= anc["end"]["hit_rate"] <= 1

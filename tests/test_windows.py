@@ -75,8 +75,10 @@ def test_windows_at_episode_end(written, episodes):
 def test_relative_action_chunks(written, episodes):
     """model.relative_actions: each chunk minus the state at t in action layout, normalised by
     the ``relative_action`` statistics, which cover exactly the (t, k) pairs the loader builds;
-    unnormalise + reference(state_t) gives the raw actions back."""
+    the evaluation side's inverse (``policies.decode_chunk``: unnormalise, add reference(state_t)
+    of the raw state, threshold the gripper) gives the raw actions back, for both layouts."""
     from posa_jax import actions as actions_lib
+    from posa_jax.policies import decode_chunk
     data_dir, path = written
     ds = rlds.load_dataset(data_dir)
     stats = ds.stats
@@ -88,13 +90,18 @@ def test_relative_action_chunks(written, episodes):
     np.testing.assert_array_equal(ref[9:16], st[0:7])     # joints
     assert ref[16] == 0.0                                 # gripper stays absolute
     prep = windows.prepare_episode(ds[0], stats, ByteTokenizer(context_length=48), relative=True)
+    prep_abs = windows.prepare_episode(ds[0], stats, ByteTokenizer(context_length=48))
     length = len(want["action"])
     for t in (0, 7, length - 3):
         w = windows.window_at(prep, t)
         idx, _ = windows.chunk_indices(t, length)
-        back = actions_lib.to_absolute(
-            stats_lib.unnormalize(w["actions"], stats, "relative_action"), want["state"][t])
-        np.testing.assert_allclose(back, want["action"][idx], atol=2e-6)
+        raw = want["action"][idx]
+        back = np.asarray(decode_chunk(w["actions"], want["state"][t], stats, True))
+        np.testing.assert_allclose(back[:, :-1], raw[:, :-1], atol=2e-6)
+        np.testing.assert_array_equal(back[:, -1], raw[:, -1] > 0.5)
+        w_abs = windows.window_at(prep_abs, t)
+        back = np.asarray(decode_chunk(w_abs["actions"], want["state"][t], stats, False))
+        np.testing.assert_allclose(back[:, :-1], raw[:, :-1], atol=2e-6)
     pairs = np.concatenate([actions_lib.relative_chunks(episodes[i]["state"],
                                                        episodes[i]["action"], 30)
                             for i in source_index(path)["train"]])
