@@ -211,7 +211,8 @@ def main():
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
-                    "train, call1_unrolled, call32, train_rest (default: all, in that order)")
+                    "train, call1_unrolled, call1_nocache, call32, train_rest (default: all, in that "
+                    "order)")
     args = ap.parse_args()
     repeats = 5 if args.quick else args.repeats
     config = load_config(args.quick)
@@ -244,17 +245,19 @@ def main():
     log(f"paper policy: {res['params']:,} parameters drawn")
     res["policy_call"], res["train_step"] = {}, {}
 
-    def policy_call(b: int, unroll: bool):
-        call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r, unroll=unroll))
+    def policy_call(b: int, unroll: bool, cache: bool = True):
+        call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r, unroll=unroll,
+                                                        cache_memory=cache))
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
                if k in P.OBS_KEYS}
         lowered = call.lower(params, obs, jax.random.key(1))
         compiled = lowered.compile()
-        name = f"batch{b}" + ("_unrolled" if unroll else "")
+        name = f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
         log(f"policy call {name}: compiled")
         med, p90 = timed(compiled, params, obs, jax.random.key(1), repeats=repeats)
         res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
                                         flow_steps=config.loss.flow_steps, unrolled=unroll,
+                                        memory_cache=cache,
                                         program=program_stats(lowered, compiled, med))
         log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f})")
 
@@ -292,6 +295,7 @@ def main():
     jobs = [("call1", lambda: policy_call(1, False)),
             ("train", lambda: train_step(train_batches[0])),
             ("call1_unrolled", lambda: policy_call(1, True)),
+            ("call1_nocache", lambda: policy_call(1, False, cache=False)),
             ("call32", lambda: policy_call(32, False))]
     jobs += [("train_rest", lambda b=b: train_step(b)) for b in train_batches[1:]]
     for name, job in jobs:

@@ -56,3 +56,23 @@ def test_flow_transformer_shapes_and_cross_attention(causal):
     np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-5)
     with pytest.raises(ValueError, match="chunk"):
         model.apply(params, jnp.zeros((2, 29, 17)), tau, obs)
+
+
+def test_observation_memory_cache_gives_the_uncached_velocity():
+    """FlowTransformer.memory-style cache (memory_only=True once, then memory=...) computes the
+    same velocity and cross-attention weights as the uncached call, on the same parameters."""
+    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4)
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    tau = jnp.array([0.2, 0.7])
+    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
+    params = model.init(jax.random.key(0), x, tau, obs)
+    assert set(params["params"]) >= {"obs_proj", "memory_pos", "mem_norm", "block0", "block1"}
+    ref, inter = model.apply(params, x, tau, obs, mutable=["intermediates"])
+    memory = model.apply(params, None, None, obs, memory_only=True)
+    assert len(memory) == 2 and memory[0][0].shape == (2, 7, 4, 8)
+    v, inter_c = model.apply(params, x, tau, None, memory=memory, mutable=["intermediates"])
+    np.testing.assert_allclose(v, ref, atol=1e-5)
+    np.testing.assert_allclose(inter_c["intermediates"]["block1"]["cross_attn_weights"][0],
+                               inter["intermediates"]["block1"]["cross_attn_weights"][0],
+                               atol=1e-6)

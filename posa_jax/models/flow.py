@@ -13,6 +13,13 @@ The last block's cross-attention weights averaged over heads are sown into the
 
 Time convention (paper): x_tau = (1 - tau) z0 + tau A, tau = 0 is noise and tau = 1 data;
 ``euler_sample`` integrates dx/dtau = v from 0 to 1 in equal steps.
+
+Observation memory cache: the memory's LayerNorm is per token, so every memory token but the
+time token is the same at each of the sampler's steps, and so are their cross-attention keys
+and values. ``FlowTransformer.memory(obs_tokens)`` computes those once (per block: keys and
+values [B, S, heads, head_dim]); ``__call__(..., memory=that)`` then projects only the time
+token. Same parameters, same numbers as the uncached call (a test checks it); the sampler
+saves the observation tokens' projections at every step (2 x depth matmuls over S tokens).
 """
 
 from __future__ import annotations
@@ -42,11 +49,20 @@ class Attention(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, kv, mask=None, return_weights: bool = False):
-        d = x.shape[-1]
+    def __call__(self, x, kv, mask=None, return_weights: bool = False, cached=None,
+                 kv_only: bool = False):
+        """``cached`` (keys, values) [B, S', heads, hd] are appended after kv's own; with
+        ``kv_only`` the call returns kv's (keys, values) and nothing else."""
+        d = kv.shape[-1]
         hd = d // self.num_heads
         dense = lambda name: nn.DenseGeneral((self.num_heads, hd), dtype=self.dtype, name=name)
-        q, k, v = dense("query")(x), dense("key")(kv), dense("value")(kv)
+        k, v = dense("key")(kv), dense("value")(kv)
+        if kv_only:
+            return k, v
+        if cached is not None:
+            k = jnp.concatenate([k, cached[0].astype(k.dtype)], axis=1)
+            v = jnp.concatenate([v, cached[1].astype(v.dtype)], axis=1)
+        q = dense("query")(x)
         logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32)
         logits = logits / math.sqrt(hd)
         if mask is not None:
@@ -68,15 +84,21 @@ class DecoderBlock(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, mem, deterministic: bool = True):
+    def __call__(self, x, mem, deterministic: bool = True, cached=None,
+                 memory_only: bool = False):
+        """``memory_only``: the cross-attention (keys, values) of ``mem`` (x unused); else the
+        block's output, with ``cached`` memory keys/values appended after ``mem``'s own."""
+        cross = Attention(self.num_heads, self.dtype, name="cross_attn")
+        if memory_only:
+            return cross(mem, mem, kv_only=True)
         t = x.shape[1]
         mask = jnp.tril(jnp.ones((t, t), bool))[None, None] if self.causal else None
         drop = nn.Dropout(self.dropout, deterministic=deterministic)
         h = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
         h, _ = Attention(self.num_heads, self.dtype, name="self_attn")(h, h, mask)
         x = x + drop(h)
-        h, w = Attention(self.num_heads, self.dtype, name="cross_attn")(
-            nn.LayerNorm(dtype=self.dtype, name="ln2")(x), mem, return_weights=self.sow_cross)
+        h, w = cross(nn.LayerNorm(dtype=self.dtype, name="ln2")(x), mem,
+                     return_weights=self.sow_cross, cached=cached)
         if self.sow_cross:
             self.sow("intermediates", "cross_attn_weights", w)
         x = x + drop(h)
@@ -104,29 +126,46 @@ class FlowTransformer(nn.Module):
     causal: bool = False
     dtype: Any = jnp.float32
 
+    def _block(self, i: int) -> DecoderBlock:
+        return DecoderBlock(self.num_heads, self.mlp_ratio, self.dropout, self.causal,
+                            sow_cross=(i == self.depth - 1), dtype=self.dtype, name=f"block{i}")
+
     @nn.compact
-    def __call__(self, x_tau: jnp.ndarray, tau: jnp.ndarray, obs_tokens: jnp.ndarray,
-                 deterministic: bool = True) -> jnp.ndarray:
-        """x_tau [B, T, A], tau [B], obs_tokens [B, S, D_obs] -> velocity [B, T, A] float32."""
+    def __call__(self, x_tau: jnp.ndarray | None, tau: jnp.ndarray | None, obs_tokens,
+                 deterministic: bool = True, memory=None, memory_only: bool = False):
+        """x_tau [B, T, A], tau [B], obs_tokens [B, S, D_obs] -> velocity [B, T, A] float32.
+
+        ``memory_only``: returns the observation memory cache (module docstring; x_tau and tau
+        unused); ``memory``: that cache, in place of ``obs_tokens`` (which may then be None)."""
+        d = self.width
+        mem_norm = nn.LayerNorm(dtype=self.dtype, name="mem_norm")
+        if memory is None:  # the observation part of the memory: per-token, tau-free
+            obs = nn.Dense(d, dtype=self.dtype, name="obs_proj")(obs_tokens)
+            mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
+                                 (1 + obs.shape[1], d))
+            mem_obs = mem_norm(obs + mem_pos[1:].astype(obs.dtype))
+            if memory_only:
+                return tuple(self._block(i)(None, mem_obs, memory_only=True)
+                             for i in range(self.depth))
+        else:
+            mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
+                                 (1 + memory[0][0].shape[1], d))
         b, t, a = x_tau.shape
         if (t, a) != (self.chunk, self.action_dim):
             raise ValueError(f"action chunk has shape [{t}, {a}], expected "
                              f"[{self.chunk}, {self.action_dim}] (config.model.chunk, action_dim)")
-        d = self.width
         temb = timestep_embedding(tau, d)
         temb = nn.Dense(d, dtype=self.dtype, name="time_fc2")(
             nn.gelu(nn.Dense(4 * d, dtype=self.dtype, name="time_fc1")(temb)))
-        mem = nn.Dense(d, dtype=self.dtype, name="obs_proj")(obs_tokens)
-        mem = jnp.concatenate([temb[:, None].astype(mem.dtype), mem], axis=1)
-        mem_pos = self.param("memory_pos", nn.initializers.normal(0.02), (mem.shape[1], d))
-        mem = nn.LayerNorm(dtype=self.dtype, name="mem_norm")(mem + mem_pos.astype(mem.dtype))
+        mem_t = mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))
+        mem = mem_t if memory is not None else jnp.concatenate(
+            [mem_t.astype(mem_obs.dtype), mem_obs], axis=1)
         x = nn.Dense(d, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype))
         pos = self.param("action_pos", nn.initializers.normal(0.02), (t, d))
         x = x + pos.astype(x.dtype)
         for i in range(self.depth):
-            x = DecoderBlock(self.num_heads, self.mlp_ratio, self.dropout, self.causal,
-                             sow_cross=(i == self.depth - 1), dtype=self.dtype,
-                             name=f"block{i}")(x, mem, deterministic)
+            x = self._block(i)(x, mem, deterministic,
+                               cached=None if memory is None else memory[i])
         x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
 

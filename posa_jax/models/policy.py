@@ -145,9 +145,14 @@ class PosAPolicy(nn.Module):
         st = self.state_proj(state.astype(jnp.float32))[:, None]
         return jnp.concatenate([vis, txt.astype(vis.dtype), st.astype(vis.dtype)], axis=1)
 
-    def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True):
-        """x_tau [B, T, A], tau [B], obs [B, S, W] -> v [B, T, A] float32."""
-        return self.flow(x_tau, tau, obs_tokens, deterministic)
+    def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True, memory=None):
+        """x_tau [B, T, A], tau [B], obs [B, S, W] -> v [B, T, A] float32 (``memory``: the
+        flow's observation cache from ``flow_memory``, in place of obs)."""
+        return self.flow(x_tau, tau, obs_tokens, deterministic, memory=memory)
+
+    def flow_memory(self, obs_tokens):
+        """obs [B, S, W] -> the flow transformer's observation keys/values (``models.flow``)."""
+        return self.flow(None, None, obs_tokens, memory_only=True)
 
     def __call__(self, images, tokens, state, x_tau, tau, deterministic: bool = True):
         obs, enc = self.observation_tokens(images, tokens, state)
@@ -294,10 +299,11 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
 
 def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
                    num_steps: int | None = None, return_encoding: bool = False,
-                   unroll: bool = False):
+                   unroll: bool = False, cache_memory: bool = True):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
     (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``),
-    unrolled into straight-line code with ``unroll`` (``euler_sample``).
+    unrolled into straight-line code with ``unroll`` (``euler_sample``). ``cache_memory``: the
+    observation's cross-attention keys/values computed once, not at every step (same numbers).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
     validate_inputs(model.config, obs, OBS_KEYS)
     m = model.config.model
@@ -307,8 +313,12 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
                                   method=PosAPolicy.observation_tokens)
     z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, m.action_dim), jnp.float32)
 
+    memory = model.apply(variables, obs_tokens, method=PosAPolicy.flow_memory) \
+        if cache_memory else None
+
     def velocity(x, tau):
-        return model.apply(variables, x, tau, obs_tokens, method=PosAPolicy.velocity)
+        return model.apply(variables, x, tau, None if cache_memory else obs_tokens,
+                           memory=memory, method=PosAPolicy.velocity)
 
     actions = euler_sample(velocity, z0, steps, unroll)
     return (actions, enc) if return_encoding else actions
