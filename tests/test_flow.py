@@ -28,6 +28,16 @@ def test_euler_reaches_target_of_straight_line_field():
     np.testing.assert_allclose(half, a, atol=1e-5)
 
 
+def test_unrolled_sampler_matches_the_loop():
+    """unroll=True is straight-line code (no while loop in the program), same numbers."""
+    z0 = jnp.linspace(-1.0, 1.0, 6).reshape(2, 3)
+    field = lambda x, tau: jnp.sin(x) * (1.0 + tau[:, None])  # noqa: E731
+    loop = euler_sample(field, z0, 10)
+    np.testing.assert_allclose(euler_sample(field, z0, 10, unroll=True), loop, atol=1e-6)
+    text = jax.jit(lambda z: euler_sample(field, z, 10, unroll=True)).lower(z0).as_text()
+    assert "while" not in text
+
+
 def test_euler_linear_field_in_tau_matches_riemann_sum():
     """v = tau: exact integral 1/2, left Riemann sum with N steps gives (N-1)/(2N)."""
     z0 = jnp.zeros((1, 1))

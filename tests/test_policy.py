@@ -143,16 +143,15 @@ def test_bf16_compute_and_sampling(tiny):
     assert acts.shape == (2, 30, 17) and bool(jnp.isfinite(acts).all())
 
 
-def test_sampling_variants_give_the_same_actions(tiny):
-    """The observation-memory cache and the unrolled sampler change the program, not the
-    numbers: the same chunk as the plain loop over the uncached velocity (fp32)."""
+def test_memory_cache_gives_the_same_actions(tiny):
+    """The observation-memory cache (the default) changes the program, not the numbers: the
+    same chunk as the loop over the uncached velocity (fp32). The unrolled sampler is checked
+    at the flow level (tests/test_flow.py)."""
     _, model, params, batch = tiny
     obs = {k: batch[k][:2] for k in P.OBS_KEYS}
     key = jax.random.key(4)
     ref = P.sample_actions(model, params, obs, key, cache_memory=False)
-    for kw in (dict(), dict(unroll=True)):
-        np.testing.assert_allclose(P.sample_actions(model, params, obs, key, **kw), ref,
-                                   atol=1e-5)
+    np.testing.assert_allclose(P.sample_actions(model, params, obs, key), ref, atol=1e-5)
 
 
 def test_bad_inputs_name_the_field(tiny):
