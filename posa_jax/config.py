@@ -90,6 +90,7 @@ def base_config() -> ml_collections.ConfigDict:
     lo.alpha = 0.5                 # L_anchor = alpha * L_f + (1 - alpha) * L_c
     lo.lam = 1.0                   # L_total = L_action + lam * L_anchor
     lo.focal_gamma = 2.0
+    lo.focal_reduction = "mean"    # or "target_mass" (posa_jax.losses)
     lo.sigma_task = 0.1            # fraction of the image's shorter side
     lo.sigma_end = 1.0 / 15.0
     lo.pos_threshold = 0.7         # positive patches: F > 0.7
@@ -183,6 +184,10 @@ def validate_config(cfg: ml_collections.ConfigDict,
     m = cfg.model
     if m.refine not in REFINE_MODES:
         raise ValueError(f"config.model.refine={m.refine!r}; valid: {REFINE_MODES}")
+    reduction = cfg.loss.get("focal_reduction", "mean")
+    if reduction not in ("mean", "target_mass"):
+        raise ValueError(f"config.loss.focal_reduction={reduction!r}; valid: 'mean', "
+                         f"'target_mass'")
     if m.vision_backbone not in BACKBONES:
         raise ValueError(f"config.model.vision_backbone={m.vision_backbone!r}; valid: {BACKBONES}")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):

@@ -19,7 +19,11 @@ Decisions
   penalty-reduced focal loss was rejected: it treats only entries with ``y == 1`` as positives
   and normalises by their count; our grid-sampled Gaussians have no exact 1, so it would see no
   positives at all (or would need targets re-peaked onto a grid cell, which moves the anchor).
-* Reduction: mean over valid (mask-weighted) elements; all-masked gives 0.
+* Reduction: mean over valid (mask-weighted) elements; all-masked gives 0. A map has a few
+  target patches among hundreds, so the mean is small (about 0.015 on ``sim_grasp``) and so is
+  each target patch's gradient. ``reduction="target_mass"`` divides the same sum by the valid
+  targets' total mass ``sum(y)`` instead, the soft analogue of CenterNet normalising by its
+  number of positives (``config.loss.focal_reduction``; the default stays "mean").
 * Contrastive loss: the paper's pairwise BCE, ``s_mn = z_m . z_n / exp(log_tau)``, targets
   ``1[g_m == g_n]``, averaged over ordered off-diagonal pairs of valid rows (each unordered pair
   appears twice, which leaves the mean unchanged since ``s`` is symmetric).
@@ -114,6 +118,7 @@ def focal_loss_with_logits(
     target: jax.Array,
     mask: jax.Array | None = None,
     gamma: float = 2.0,
+    reduction: str = "mean",
 ) -> jax.Array:
     """Soft-target focal loss on logits, numerically stable for any logit magnitude.
 
@@ -125,15 +130,26 @@ def focal_loss_with_logits(
       target: ``[...]`` soft targets in [0, 1].
       mask: optional weights broadcastable to ``[...]``.
       gamma: focusing exponent (>= 0).
+      reduction: "mean" (over valid elements) or "target_mass" (the valid elements' sum over
+        the valid targets' sum ``sum(mask * y)``; see the module docstring).
 
     Returns:
-      scalar float32; 0 when everything is masked.
+      scalar float32; 0 when everything is masked (or, for "target_mass", no target mass).
     """
     x = jnp.asarray(logits, jnp.float32)
     y = jnp.asarray(target, jnp.float32)
     bce = -(y * jax.nn.log_sigmoid(x) + (1.0 - y) * jax.nn.log_sigmoid(-x))
     p = jax.nn.sigmoid(x)
-    return _masked_mean(_modulator(jnp.abs(y - p), gamma) * bce, mask)
+    fl = _modulator(jnp.abs(y - p), gamma) * bce
+    if reduction == "mean":
+        return _masked_mean(fl, mask)
+    if reduction != "target_mass":
+        raise ValueError(f"focal reduction {reduction!r}; valid: 'mean', 'target_mass'")
+    w = jnp.ones_like(fl) if mask is None else jnp.broadcast_to(
+        jnp.asarray(mask).astype(jnp.float32), fl.shape)
+    num = jnp.sum(jnp.where(w > 0, fl, 0.0) * w)
+    den = jnp.sum(w * y)
+    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
 
 
 def contrastive_loss(

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from posa_jax import losses
 
@@ -69,6 +70,21 @@ def test_focal_logits_matches_probs_and_is_stable():
     val, g = jax.value_and_grad(losses.focal_loss_with_logits)(big, tgt)
     np.testing.assert_allclose(val, (0 + 0 + 100 + 100) / 4, rtol=1e-4)  # (1)^2 * 100 each wrong
     assert np.all(np.isfinite(g))
+
+
+def test_focal_target_mass_reduction():
+    """reduction="target_mass": the masked sum over the masked targets' sum (closed form), 0
+    with no target mass; an unknown reduction is refused."""
+    logits = jnp.asarray(np.log(P / (1 - P)), jnp.float32)
+    mask = np.array([[True, False], [True, True]])
+    fl = _np_focal(P, Y)
+    want = (fl * mask).sum() / (Y * mask).sum()
+    got = losses.focal_loss_with_logits(logits, Y, mask, reduction="target_mass")
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    zero = losses.focal_loss_with_logits(logits, np.zeros_like(Y), mask, reduction="target_mass")
+    assert float(zero) == 0.0
+    with pytest.raises(ValueError, match="target_mass"):
+        losses.focal_loss_with_logits(logits, Y, reduction="sum")
 
 
 def test_focal_mask():

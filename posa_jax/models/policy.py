@@ -182,7 +182,8 @@ class PosAPolicy(nn.Module):
         maps, valid = jnp.stack(maps, 1), jnp.stack(valid, 1)  # [B,Q,C,N], [B,Q,C]
         logits = enc["anchor_logits"].astype(jnp.float32)
         focal = losses.focal_loss_with_logits(logits, maps, mask=valid[..., None],
-                                              gamma=lo.focal_gamma)
+                                              gamma=lo.focal_gamma,
+                                              reduction=lo.get("focal_reduction", "mean"))
 
         f_i = enc["clip_patches"].astype(jnp.float32).reshape(b, c * n, -1)
         v_obj, obj_ok = anchors.positive_mean(f_i, maps[:, 0].reshape(b, c * n),
