@@ -10,7 +10,7 @@
 # (extra --config.* flags), TRAIN_SECONDS (time budget of this call's training), EVAL (flags
 # for posa_jax.evaluate; empty = no evaluation), RESULTS (where logs, plots and tables are
 # copied, default $RUN/results), DIAGNOSE (seconds for experiments/diagnose_policy.py on the
-# val split after training: chunk errors, anchor-map quality, a short closed loop; default 120,
+# val split, after the evaluation: chunk errors, anchor-map quality, a short closed loop; default 120,
 # 0 = skip; its failure does not stop the chain).
 set -uo pipefail
 : "${CONFIG:?set CONFIG}" "${RUN:?set RUN}"
@@ -50,16 +50,16 @@ hist = json.load(open(os.path.join(sys.argv[1], "train_history.json")))
 viz.loss_curves(hist, os.path.join(sys.argv[2], "loss.png"), os.path.basename(sys.argv[1]))
 print("[chain] last:", json.dumps(hist[-1]) if hist else None)
 PY
+if [ -n "${EVAL:-}" ]; then
+  log "evaluating: $EVAL"
+  python -m posa_jax.evaluate --config "$CONFIG" --checkpoint "$RUN" --output "$RESULTS/eval" \
+    $EVAL >"$RESULTS/evaluate.log" 2>&1; rc=$?; show "$RESULTS/evaluate.log"; [ $rc = 0 ] || exit 1
+fi
 if [ "${DIAGNOSE:-120}" -gt 0 ]; then
   log "diagnosing (at most ${DIAGNOSE:-120} s)"
   timeout "${DIAGNOSE:-120}" python experiments/diagnose_policy.py --checkpoint "$RUN" \
     --data-dir "$DATA" --split val --episodes 5 --scenes 2 --no-expert \
     --out "$RESULTS/diagnose.json" >"$RESULTS/diagnose.log" 2>&1 || log "diagnose: rc $?"
   tail -n 4 "$RESULTS/diagnose.log"
-fi
-if [ -n "${EVAL:-}" ]; then
-  log "evaluating: $EVAL"
-  python -m posa_jax.evaluate --config "$CONFIG" --checkpoint "$RUN" --output "$RESULTS/eval" \
-    $EVAL >"$RESULTS/evaluate.log" 2>&1; rc=$?; show "$RESULTS/evaluate.log"; [ $rc = 0 ] || exit 1
 fi
 log "done"
