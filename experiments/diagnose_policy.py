@@ -43,8 +43,12 @@ from posa_jax.sim.env import GraspEnv  # noqa: E402
 JOINTS = slice(9, 16)  # joint targets in the 17-D action
 
 
-def offline(pol, params, tok, episodes, samples: int) -> dict:
-    fn = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[0])
+def chunk_fn(pol, params):
+    """One compiled ``pol.chunk`` (chunk and anchor maps) shared by the offline checks."""
+    return jax.jit(lambda o, t, r: pol.chunk(params, o, t, r))
+
+
+def offline(fn, tok, episodes, samples: int) -> dict:
     err, spread, jit, demo_jit = [], [], [], []
     for ep in episodes:
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
@@ -53,7 +57,7 @@ def offline(pol, params, tok, episodes, samples: int) -> dict:
                                                     ep["wrist_image"][t]])[None]),
                        state=jnp.asarray(ep["state"][t][None]))
             demo = np.asarray(ep["action"][t:t + 30])[:, JOINTS]
-            draws = np.stack([np.asarray(fn(obs, tokens, jax.random.PRNGKey(i)))[0][:, JOINTS]
+            draws = np.stack([np.asarray(fn(obs, tokens, jax.random.PRNGKey(i))[0])[0][:, JOINTS]
                               for i in range(samples)])
             err.append(np.abs(draws - demo).mean())
             spread.append(draws.std(0).mean())
@@ -83,12 +87,11 @@ def anchor_scores(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> di
                 map_mean=float(p.mean()))
 
 
-def anchor_quality(pol, params, tok, episodes, refine: str) -> dict:
+def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
     """The policy's anchor maps on demo frames t = 0, 15, 30, ... against their targets."""
     m = pol.model.config.model
     grid = (m.image_size // m.clip_vision.patch_size,) * 2
     hw = (m.image_size, m.image_size)
-    fn = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[1])
     preds, targs, refine_means = {"task": [], "end": []}, {"task": [], "end": []}, []
     valid = {"task": [], "end": []}
     for ep in episodes:
@@ -99,7 +102,7 @@ def anchor_quality(pol, params, tok, episodes, refine: str) -> dict:
             obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t],
                                                     ep["wrist_image"][t]])[None]),
                        state=jnp.asarray(ep["state"][t][None]))
-            maps = np.asarray(fn(obs, tokens, jax.random.PRNGKey(0)))[0]   # [Q, C, N]
+            maps = np.asarray(fn(obs, tokens, jax.random.PRNGKey(0))[1])[0]   # [Q, C, N]
             refine_means.append(float(np.asarray(combine_maps(maps[None], refine)).mean()))
             tgt = anchors_lib.anchor_targets(
                 ee[t][None], ee[max(int(event[t]), 0)][None], np.array([event[t] >= 0]),
@@ -153,12 +156,13 @@ def main(argv=None):
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
     targets = tuple(cfg.get("eval", {}).get("objects", ())) or None
+    fn = chunk_fn(pol, params)
     out = dict(provenance(), checkpoint=os.path.basename(os.path.normpath(a.checkpoint)),
                relative_actions=bool(cfg.model.get("relative_actions", False)),
                train_steps=int(cfg.train.num_steps), split=a.split,
-               offline=offline(pol, params, tok, eps, a.samples))
+               offline=offline(fn, tok, eps, a.samples))
     print(json.dumps(out["offline"]), flush=True)
-    out["anchors"] = anchor_quality(pol, params, tok, eps, cfg.model.refine)
+    out["anchors"] = anchor_quality(pol, fn, tok, eps, cfg.model.refine)
     print(json.dumps(out["anchors"]), flush=True)
     out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
     if not a.no_expert:
