@@ -16,9 +16,9 @@ Time convention (paper): x_tau = (1 - tau) z0 + tau A, tau = 0 is noise and tau 
 
 Observation memory cache: the memory's LayerNorm is per token, so every memory token but the
 time token is the same at each of the sampler's steps, and so are their cross-attention keys
-and values. ``FlowTransformer.memory(obs_tokens)`` computes those once (per block: keys and
-values [B, S, heads, head_dim]); ``__call__(..., memory=that)`` then projects only the time
-token. Same parameters, same numbers as the uncached call (a test checks it); the sampler
+and values. ``FlowTransformer(None, None, obs_tokens, memory_only=True)`` computes those once
+(a tuple over blocks of keys and values [B, S, heads, head_dim]); ``__call__(x_tau, tau, None,
+memory=that)`` then projects only the time token. Same parameters, same numbers as the uncached call (a test checks it); the sampler
 saves the observation tokens' projections at every step (2 x depth matmuls over S tokens).
 """
 

@@ -117,11 +117,11 @@ def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 6
 def attend(q, k, v, causal: bool, impl: str | None):
     """Multi-head attention [B, N, H, Dh] x3 -> [B, N, H, Dh] with kernel ``impl`` (None: XLA).
     For 'cudnn', shapes cuDNN refuses go to the padded variant, then to XLA (see module doc)."""
-    if impl != "cudnn":
-        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
     try:
         return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
     except NotImplementedError as err:
+        if impl != "cudnn":
+            raise
         first = err
     try:
         o = _padded_attention(q, k, v, causal, impl)
