@@ -184,10 +184,11 @@ def validate_config(cfg: ml_collections.ConfigDict,
     m = cfg.model
     if m.refine not in REFINE_MODES:
         raise ValueError(f"config.model.refine={m.refine!r}; valid: {REFINE_MODES}")
+    from posa_jax.losses import FOCAL_REDUCTIONS  # jax-importing: only when validating
     reduction = cfg.loss.get("focal_reduction", "mean")
-    if reduction not in ("mean", "target_mass"):
-        raise ValueError(f"config.loss.focal_reduction={reduction!r}; valid: 'mean', "
-                         f"'target_mass'")
+    if reduction not in FOCAL_REDUCTIONS:
+        raise ValueError(f"config.loss.focal_reduction={reduction!r}; valid: "
+                         f"{', '.join(FOCAL_REDUCTIONS)}")
     if m.vision_backbone not in BACKBONES:
         raise ValueError(f"config.model.vision_backbone={m.vision_backbone!r}; valid: {BACKBONES}")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):

@@ -63,6 +63,20 @@ __all__ = [
 ]
 
 _PROB_EPS = 1e-6  # probabilities are clipped to [eps, 1 - eps] before the logs.
+FOCAL_REDUCTIONS = ("mean", "target_mass")  # see the module docstring
+
+
+def _weighted_ratio(values: jax.Array, w: jax.Array, den: jax.Array) -> jax.Array:
+    """``sum(w * values) / den`` (values where w = 0 ignored, even if not finite); 0 if den = 0."""
+    num = jnp.sum(jnp.where(w > 0, values, 0.0) * w)
+    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
+
+
+def _weights(mask: jax.Array | None, shape) -> jax.Array:
+    """``mask`` (bool/float, broadcastable to ``shape``; None: all ones) as float32 weights."""
+    if mask is None:
+        return jnp.ones(shape, jnp.float32)
+    return jnp.broadcast_to(jnp.asarray(mask).astype(jnp.float32), shape)
 
 
 def _masked_mean(values: jax.Array, mask: jax.Array | None) -> jax.Array:
@@ -70,10 +84,8 @@ def _masked_mean(values: jax.Array, mask: jax.Array | None) -> jax.Array:
     values = jnp.asarray(values, jnp.float32)
     if mask is None:
         return jnp.mean(values)
-    w = jnp.broadcast_to(jnp.asarray(mask).astype(jnp.float32), values.shape)
-    num = jnp.sum(jnp.where(w > 0, values, 0.0) * w)
-    den = jnp.sum(w)
-    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
+    w = _weights(mask, values.shape)
+    return _weighted_ratio(values, w, jnp.sum(w))
 
 
 def _modulator(err: jax.Array, gamma: float | jax.Array) -> jax.Array:
@@ -141,15 +153,12 @@ def focal_loss_with_logits(
     bce = -(y * jax.nn.log_sigmoid(x) + (1.0 - y) * jax.nn.log_sigmoid(-x))
     p = jax.nn.sigmoid(x)
     fl = _modulator(jnp.abs(y - p), gamma) * bce
+    if reduction not in FOCAL_REDUCTIONS:
+        raise ValueError(f"focal reduction {reduction!r}; valid: {', '.join(FOCAL_REDUCTIONS)}")
     if reduction == "mean":
         return _masked_mean(fl, mask)
-    if reduction != "target_mass":
-        raise ValueError(f"focal reduction {reduction!r}; valid: 'mean', 'target_mass'")
-    w = jnp.ones_like(fl) if mask is None else jnp.broadcast_to(
-        jnp.asarray(mask).astype(jnp.float32), fl.shape)
-    num = jnp.sum(jnp.where(w > 0, fl, 0.0) * w)
-    den = jnp.sum(w * y)
-    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
+    w = _weights(mask, fl.shape)
+    return _weighted_ratio(fl, w, jnp.sum(w * y))
 
 
 def contrastive_loss(
