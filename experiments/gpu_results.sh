@@ -39,12 +39,14 @@ pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
   python experiments/bench_policy.py --repeats 20 ${POLICY_ARGS:-} --out "$R/bench_policy.json"
 [ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python experiments/bench_train.py \
   --config configs/sim_grasp.py --out "$R/bench_train.json"
-export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL=${EVAL:---trials 100}
-export GEN_ARGS="--config.generate.demos_per_cell=2 --config.generate.batch_size=300"
-export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS="--config.train.num_steps=6000 \
+# GEN_ARGS / TRAIN_ARGS replace the defaults below (300 demos, 6000 steps); EVAL="" skips the
+# evaluation (unset: 100 trials per object).
+export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL=${EVAL---trials 100}
+export GEN_ARGS=${GEN_ARGS:-"--config.generate.demos_per_cell=2 --config.generate.batch_size=300"}
+export TRAIN_SECONDS=${TRAIN_SECONDS:-120} TRAIN_ARGS=${TRAIN_ARGS:-"--config.train.num_steps=6000 \
 --config.optim.total_steps=6000 --config.optim.warmup_steps=300 \
 --config.optim.anchor_warmup_steps=600 --config.train.checkpoint_every=1000 \
---config.train.val_every=1000"
+--config.train.val_every=1000"}
 if [ "${T_CHAIN:-300}" -gt 0 ]; then
   TAIL=40 stage "${T_CHAIN:-300}" chain bash experiments/gpu_chain.sh
   cp "$(ls "$R"/grasp/eval/videos/*.gif 2>/dev/null | head -1)" "$R/grasp/" 2>/dev/null; pack
