@@ -13,7 +13,9 @@ are the reference. Anchor maps on the same demo frames (``anchors``): for the ta
 end-effector map, how far the predicted map's peak lies from the supervised target's peak (in
 patches), how often it is within 1.5 patches, the map's value at the target peak against its
 mean, and the mean of the combined map that multiplies the DINOv2 tokens (near 0: the flow
-transformer sees almost no visual features). Writes JSON (with provenance).
+transformer sees almost no visual features). Whether the chunk reads the cameras at all
+(``image_dependence``): the same frame's chunk with another episode's images. Writes JSON (with
+provenance).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from posa_jax import actions as actions_lib  # noqa: E402
 from posa_jax import anchors as anchors_lib  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
 from posa_jax.data import windows  # noqa: E402
@@ -67,6 +70,33 @@ def offline(fn, tok, episodes, samples: int) -> dict:
                 spread_between_draws_rad=float(np.mean(spread)),
                 joint_change_per_step_rad=float(np.mean(jit)),
                 demo_joint_change_per_step_rad=float(np.mean(demo_jit)))
+
+
+def image_dependence(fn, tok, episodes) -> dict:
+    """Does the chunk depend on the cameras? At frames t = 0, 15, ... of episode i, the chunk (one
+    fixed noise draw) with its own images against the chunk with episode i+1's images at the same
+    t, same state and instruction (mean |change| of the joint targets, rad). The scale is how much
+    the two demos' motions differ at t (each chunk relative to its own state): a policy that reads
+    the object's place from the images changes its chunk by about that much; a blind one by ~0."""
+    swap, demo_diff = [], []
+    for a, b in zip(episodes, episodes[1:]):
+        tokens = jnp.asarray(tok([a["language_instruction"]]))
+        for t in range(0, min(len(a["action"]), len(b["action"])) - 29, 15):
+            state = jnp.asarray(a["state"][t][None])
+            chunks = [np.asarray(fn(dict(images=jnp.asarray(np.stack([ep["head_image"][t],
+                                                                      ep["wrist_image"][t]])[None]),
+                                         state=state), tokens, jax.random.PRNGKey(0))[0])[0]
+                      for ep in (a, b)]
+            swap.append(np.abs(chunks[0][:, JOINTS] - chunks[1][:, JOINTS]).mean())
+            motion = [actions_lib.to_relative(np.asarray(ep["action"][t:t + 30], np.float32),
+                                              np.asarray(ep["state"][t], np.float32))[:, JOINTS]
+                      for ep in (a, b)]
+            demo_diff.append(np.abs(motion[0] - motion[1]).mean())
+    if not swap:
+        return dict(frames=0)
+    change, scale = float(np.mean(swap)), float(np.mean(demo_diff))
+    return dict(frames=len(swap), image_swap_change_rad=change,
+                demo_motion_difference_rad=scale, ratio=change / max(scale, 1e-9))
 
 
 def anchor_scores(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> dict:
@@ -164,6 +194,8 @@ def main(argv=None):
     print(json.dumps(out["offline"]), flush=True)
     out["anchors"] = anchor_quality(pol, fn, tok, eps, cfg.model.refine)
     print(json.dumps(out["anchors"]), flush=True)
+    out["image_dependence"] = image_dependence(fn, tok, eps)
+    print(json.dumps(out["image_dependence"]), flush=True)
     out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
     if not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]

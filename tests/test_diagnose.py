@@ -5,6 +5,7 @@ import importlib.util
 import json
 import pathlib
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -37,6 +38,30 @@ def test_anchor_scores_closed_form():
     assert mod.anchor_scores(moved, target, np.zeros((2, 1), bool)) == {"pairs": 0}
 
 
+def test_image_dependence_tells_a_blind_chunk_from_a_seeing_one():
+    """A chunk that ignores the images changes by 0 when they are swapped; one that adds the
+    head image's mean changes by exactly the difference of the two episodes' means."""
+    mod = load_module()
+    rng = np.random.default_rng(0)
+
+    def episode(level):
+        return dict(language_instruction="pick", state=rng.normal(size=(40, 17)).astype(np.float32),
+                    action=rng.normal(size=(40, 17)).astype(np.float32),
+                    head_image=np.full((40, 4, 4, 3), level, np.uint8),
+                    wrist_image=np.zeros((40, 4, 4, 3), np.uint8))
+
+    eps = [episode(10), episode(30)]
+    tok = lambda texts: np.zeros((len(texts), 3), np.int32)  # noqa: E731
+    blind = lambda o, t, r: (jnp.zeros((1, 30, 17)) + o["state"][:, :1, None], None)  # noqa: E731
+    seeing = lambda o, t, r: (jnp.zeros((1, 30, 17)) + o["images"][:, 0].mean(), None)  # noqa: E731
+    out = mod.image_dependence(blind, tok, eps)
+    assert out["frames"] == 1 and out["image_swap_change_rad"] == 0 and out["ratio"] == 0
+    assert out["demo_motion_difference_rad"] > 0
+    out = mod.image_dependence(seeing, tok, eps)
+    assert np.isclose(out["image_swap_change_rad"], 20.0)
+    assert mod.image_dependence(blind, tok, eps[:1]) == {"frames": 0}
+
+
 @pytest.mark.slow
 def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_path):
     mod = load_module()
@@ -56,3 +81,4 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     anc = res["anchors"]
     assert 0 <= anc["refine_weight_mean"] <= 1 and anc["refine"]
     assert anc["end"]["pairs"] >= 1 and 0 <= anc["end"]["hit_rate"] <= 1
+    assert res["image_dependence"]["frames"] == 0  # one episode: no pair to swap
