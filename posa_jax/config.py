@@ -73,6 +73,7 @@ def base_config() -> ml_collections.ConfigDict:
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
     m.refine = "union"             # how M_task and M_end combine before F_ref = M * F_DINO
+    m.state_token = True           # False: the flow does not see the proprioceptive state
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)
     m.clip_vision = vit_config("clip", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64,

@@ -154,6 +154,25 @@ def test_memory_cache_gives_the_same_actions(tiny):
     np.testing.assert_allclose(P.sample_actions(model, params, obs, key), ref, atol=1e-5)
 
 
+def test_no_state_token(tiny):
+    """``state_token=False`` drops the state from the flow's memory (one token and one memory
+    position fewer), so the sampled chunk no longer depends on the state; with it, it does."""
+    config, model, params, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.model.state_token = False
+    blind, blind_params = build(cfg)
+    assert "state_proj" not in blind_params
+    assert blind_params["flow"]["memory_pos"].shape[0] == params["flow"]["memory_pos"].shape[0] - 1
+    obs = {k: batch[k][:2] for k in P.OBS_KEYS}
+    moved = dict(obs, state=obs["state"] + 1.0)
+    key = jax.random.key(5)
+    np.testing.assert_array_equal(P.sample_actions(blind, blind_params, obs, key),
+                                  P.sample_actions(blind, blind_params, moved, key))
+    assert not np.allclose(P.sample_actions(model, params, obs, key),
+                           P.sample_actions(model, params, moved, key))
+    assert np.isfinite(float(P.compute_loss(blind, blind_params, batch, jax.random.key(0))[0]))
+
+
 def test_bad_inputs_name_the_field(tiny):
     config, model, params, batch = tiny
     obs = {k: batch[k][:1] for k in P.OBS_KEYS}

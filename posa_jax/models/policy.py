@@ -11,6 +11,7 @@ Data flow (paper section 3) for a batch of B samples with C cameras:
   M      = combine(sigmoid(logits)) resized to the DINOv2 grid       [B, C, Nd]
   F_ref  = M * DINOv2(images).patch_tokens          [B, C, Nd, Dd]
   obs    = [proj(F_ref) + camera embedding; proj(f_x); proj(state)]  [B, C*Nd + 2, W]
+           (no state token with ``state_token=False``: [B, C*Nd + 1, W])
   v      = FlowTransformer(x_tau, tau, obs)         [B, T, A]
 
 Refine modes (``config.model.refine``): "union" M = 1 - (1 - M_task)(1 - M_end) (default: the
@@ -137,13 +138,15 @@ class PosAPolicy(nn.Module):
         return self._obs_from(enc, state), enc
 
     def _obs_from(self, enc, state):
+        m = self.config.model
         vis = self.visual_proj(enc["refined"]) + self.camera_embed[None, :, None].astype(
             self.dtype)
         b = vis.shape[0]
         vis = vis.reshape(b, -1, vis.shape[-1])
-        txt = self.text_proj(enc["f_x"])[:, None]
-        st = self.state_proj(state.astype(jnp.float32))[:, None]
-        return jnp.concatenate([vis, txt.astype(vis.dtype), st.astype(vis.dtype)], axis=1)
+        parts = [vis, self.text_proj(enc["f_x"])[:, None].astype(vis.dtype)]
+        if m.get("state_token", True):
+            parts.append(self.state_proj(state.astype(jnp.float32))[:, None].astype(vis.dtype))
+        return jnp.concatenate(parts, axis=1)
 
     def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True, memory=None):
         """x_tau [B, T, A], tau [B], obs [B, S, W] -> v [B, T, A] float32 (``memory``: the
