@@ -51,14 +51,19 @@ def chunk_fn(pol, params):
     return jax.jit(lambda o, t, r: pol.chunk(params, o, t, r))
 
 
+def frame_obs(ep, t: int, state_of=None) -> dict:
+    """The policy's observation (batch of 1) at step t of a decoded episode: head and wrist
+    images [1, 2, H, W, 3] and the state [1, S] (of episode ``state_of`` when given)."""
+    return dict(images=jnp.asarray(np.stack([ep["head_image"][t], ep["wrist_image"][t]])[None]),
+                state=jnp.asarray((ep if state_of is None else state_of)["state"][t][None]))
+
+
 def offline(fn, tok, episodes, samples: int) -> dict:
     err, spread, jit, demo_jit = [], [], [], []
     for ep in episodes:
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
         for t in range(0, len(ep["action"]) - 29, 15):  # full 30-step demo chunks
-            obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t],
-                                                    ep["wrist_image"][t]])[None]),
-                       state=jnp.asarray(ep["state"][t][None]))
+            obs = frame_obs(ep, t)
             demo = np.asarray(ep["action"][t:t + 30])[:, JOINTS]
             draws = np.stack([np.asarray(fn(obs, tokens, jax.random.PRNGKey(i))[0])[0][:, JOINTS]
                               for i in range(samples)])
@@ -82,11 +87,8 @@ def image_dependence(fn, tok, episodes) -> dict:
     for a, b in zip(episodes, episodes[1:]):
         tokens = jnp.asarray(tok([a["language_instruction"]]))
         for t in range(0, min(len(a["action"]), len(b["action"])) - 29, 15):
-            state = jnp.asarray(a["state"][t][None])
-            chunks = [np.asarray(fn(dict(images=jnp.asarray(np.stack([ep["head_image"][t],
-                                                                      ep["wrist_image"][t]])[None]),
-                                         state=state), tokens, jax.random.PRNGKey(0))[0])[0]
-                      for ep in (a, b)]
+            chunks = [np.asarray(fn(frame_obs(ep, t, state_of=a), tokens,
+                                    jax.random.PRNGKey(0))[0])[0] for ep in (a, b)]
             swap.append(np.abs(chunks[0][:, JOINTS] - chunks[1][:, JOINTS]).mean())
             motion = [actions_lib.to_relative(np.asarray(ep["action"][t:t + 30], np.float32),
                                               np.asarray(ep["state"][t], np.float32))[:, JOINTS]
@@ -129,9 +131,7 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
         event = windows.next_event_index(np.asarray(ep["gripper_closed"]))
         ee = np.asarray(ep["ee_pos"], np.float32)
         for t in range(0, len(ep["action"]), 15):
-            obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t],
-                                                    ep["wrist_image"][t]])[None]),
-                       state=jnp.asarray(ep["state"][t][None]))
+            obs = frame_obs(ep, t)
             maps = np.asarray(fn(obs, tokens, jax.random.PRNGKey(0))[1])[0]   # [Q, C, N]
             refine_means.append(float(np.asarray(combine_maps(maps[None], refine)).mean()))
             tgt = anchors_lib.anchor_targets(
