@@ -9,7 +9,9 @@ sampled 30-step chunk against the demo's actions (mean |error| of the joint targ
 targets inside the chunk against the demo's own (jitter). Closed loop, on ``--scenes`` basic
 evaluation scenes per trained object: end-effector travel per control step (median over the
 episode) and the closest approach to the grasp point. The same numbers for the scripted expert
-are the reference. Anchor maps on the same demo frames (``anchors``): for the task and the
+are the reference. ``--demo-scenes`` also rolls out in the split's own scenes, rebuilt from the
+demos' metadata (with ``--split train``: can it redo what it was trained on?), and says how far
+the end effector strays from the demo's path. Anchor maps on the same demo frames (``anchors``): for the task and the
 end-effector map, how far the predicted map's peak lies from the supervised target's peak (in
 patches), how often it is within 1.5 patches, the map's value at the target peak against its
 mean, and the mean of the combined map that multiplies the DINOv2 tokens (near 0: the flow
@@ -35,11 +37,12 @@ import numpy as np  # noqa: E402
 from posa_jax import actions as actions_lib  # noqa: E402
 from posa_jax import anchors as anchors_lib  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
+from posa_jax import policies  # noqa: E402
 from posa_jax.data import windows  # noqa: E402
 from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.sim import objects  # noqa: E402
+from posa_jax.sim import objects, scene as scene_lib  # noqa: E402
 from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
@@ -148,18 +151,54 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
     return out
 
 
-def closed_loop(env, pol, params, tok, targets, scenes: int) -> dict:
-    sc, keys, names, _ = E.make_trials(env, "basic", scenes, targets)
+def train_trials(env, episodes):
+    """The scenes the demos ``episodes`` were recorded in, rebuilt from their metadata (object,
+    seed, grid cell, condition) the way ``posa_jax.data.generate`` built them: (scenes, env
+    keys, object names). The first observation of a rollout from them is the demo's first frame."""
+    metas = [ep["episode_metadata"] for ep in episodes]
+    keys = jax.vmap(scene_lib.seed_key)(jnp.asarray([m["seed"] for m in metas], jnp.int32))
+    scenes = []
+    for m, k in zip(metas, keys):
+        prior = scene_lib.make_prior(m["condition"], num_slots=int(env.cfg.num_slots),
+                                     disk_radius=float(env.cfg.disk_radius))
+        scenes.append(scene_lib.sample(k, prior, objects.index_of(m["object"]),
+                                       m["grid_cell"]))
+    scenes = jax.tree.map(lambda *xs: jnp.stack(xs), *scenes)
+    env_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    return scenes, env_keys, [m["object"] for m in metas]
+
+
+def first_frame_error(env, trials, episodes) -> float:
+    """Largest |pixel difference| (0-255) between the rebuilt scenes' first render and the
+    demos' first head-camera frame: 0 when ``train_trials`` rebuilt the demos' scenes."""
+    scenes, env_keys, _ = trials
+    st = jax.vmap(env.reset)(env_keys, scenes)
+    head = np.asarray(policies.observe_batch(env, st)["images"])[:, 0].astype(np.int32)
+    demo = np.stack([ep["head_image"][0] for ep in episodes]).astype(np.int32)
+    return float(np.abs(head - demo).max())
+
+
+def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
+    """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
+    ``train_trials``. With ``demos`` (the episodes of ``train_trials``) also how far the
+    end effector is from the demo's at control steps 5, 10, 30 and 60 (m, mean)."""
+    sc, keys, names = trials[:3]
     tokens = jnp.asarray(tok([objects.instruction(n) for n in names]))
     traj = jax.device_get(jax.jit(E.make_rollout(env, pol, int(env.cfg.episode_length)))(
         params, keys, sc, tokens, jax.random.PRNGKey(0)))
     m = E.episode_metrics(traj)
-    step = np.linalg.norm(np.diff(np.asarray(traj["ee"]), axis=0), axis=-1)
-    return dict(episodes=len(names), success_rate=float(m["success"].mean()),
-                median_ee_travel_per_step_m=float(np.median(step)),
-                mean_path_length_m=float(np.mean(m["path_length"])),
-                mean_reversals=float(np.mean(m["reversals"])),
-                closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
+    ee = np.asarray(traj["ee"])                      # [T, B, 3], after each step
+    step = np.linalg.norm(np.diff(ee, axis=0), axis=-1)
+    out = dict(episodes=len(names), success_rate=float(m["success"].mean()),
+               median_ee_travel_per_step_m=float(np.median(step)),
+               mean_path_length_m=float(np.mean(m["path_length"])),
+               mean_reversals=float(np.mean(m["reversals"])),
+               closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
+    if demos is not None:
+        out["ee_from_demo_m"] = {str(t): float(np.mean([
+            np.linalg.norm(ee[t - 1, b] - ep["ee_pos"][min(t, len(ep["ee_pos"]) - 1)])
+            for b, ep in enumerate(demos)])) for t in (5, 10, 30, 60)}
+    return out
 
 
 def main(argv=None):
@@ -172,6 +211,11 @@ def main(argv=None):
     ap.add_argument("--samples", type=int, default=4)
     ap.add_argument("--scenes", type=int, default=4, help="closed-loop scenes per object")
     ap.add_argument("--no-expert", action="store_true", help="skip the expert's closed loop")
+    ap.add_argument("--demo-scenes", action="store_true",
+                    help="also roll out in the scenes of the --split episodes (train: the "
+                         "scenes it was trained on)")
+    ap.add_argument("--replan-every", type=int, default=0,
+                    help="control steps between chunks in closed loop (0: the config's)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     cfg, folder = E.load_checkpoint(a.checkpoint)
@@ -181,7 +225,7 @@ def main(argv=None):
         sc = sim_config()
         sc.image_size = int(cfg.model.image_size)
     env = GraspEnv(sc)
-    replan = int(cfg.get("eval", {}).get("replan_every", 10))
+    replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
     pol, params, tok = E.build_learned(cfg, folder, env, replan)
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
@@ -189,19 +233,25 @@ def main(argv=None):
     fn = chunk_fn(pol, params)
     out = dict(provenance(), checkpoint=os.path.basename(os.path.normpath(a.checkpoint)),
                relative_actions=bool(cfg.model.get("relative_actions", False)),
-               train_steps=int(cfg.train.num_steps), split=a.split,
+               train_steps=int(cfg.train.num_steps), split=a.split, replan_every=replan,
                offline=offline(fn, tok, eps, a.samples))
     print(json.dumps(out["offline"]), flush=True)
     out["anchors"] = anchor_quality(pol, fn, tok, eps, cfg.model.refine)
     print(json.dumps(out["anchors"]), flush=True)
     out["image_dependence"] = image_dependence(fn, tok, eps)
     print(json.dumps(out["image_dependence"]), flush=True)
-    out["closed_loop"] = closed_loop(env, pol, params, tok, targets, a.scenes)
+    trials = E.make_trials(env, "basic", a.scenes, targets)
+    out["closed_loop"] = closed_loop(env, pol, params, tok, trials)
+    if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?
+        demo_trials = train_trials(env, eps)
+        out["demo_scenes_first_frame_error"] = first_frame_error(env, demo_trials, eps)
+        out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok, demo_trials, eps)
     if not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]
-        out["expert_closed_loop"] = closed_loop(env, expert, None, tok, targets, a.scenes)
-    print(json.dumps({k: out[k] for k in ("closed_loop", "expert_closed_loop") if k in out}),
-          flush=True)
+        out["expert_closed_loop"] = closed_loop(env, expert, None, tok, trials)
+    print(json.dumps({k: out[k] for k in ("closed_loop", "demo_scenes_first_frame_error",
+                                          "demo_scenes_closed_loop", "expert_closed_loop")
+                      if k in out}), flush=True)
     path = a.out or os.path.join(a.checkpoint, "diagnose.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
