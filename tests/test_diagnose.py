@@ -82,3 +82,28 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert 0 <= anc["refine_weight_mean"] <= 1 and anc["refine"]
     assert anc["end"]["pairs"] >= 1 and 0 <= anc["end"]["hit_rate"] <= 1
     assert res["image_dependence"]["frames"] == 0  # one episode: no pair to swap
+
+
+@pytest.mark.slow
+def test_demo_scenes_are_rebuilt_from_metadata():
+    """``train_trials`` rebuilds the scene a demo was generated in from its metadata: the first
+    render matches the generator's first frame exactly; the same metadata with another seed
+    does not."""
+    from posa_jax.data import generate
+    from posa_jax.sim import objects, scene as scene_lib
+    from posa_jax.sim.defaults import sim_config
+    from posa_jax.sim.env import GraspEnv
+    mod = load_module()
+    cfg = sim_config()
+    cfg.image_size = 32
+    env = GraspEnv(cfg)
+    prior = scene_lib.make_prior("basic", num_slots=int(cfg.num_slots),
+                                 disk_radius=float(cfg.disk_radius))
+    run = generate.make_batch_fn(env, prior, 1)
+    _, traj = run(jnp.asarray([7]), jnp.asarray([objects.index_of("carrot")]), jnp.asarray([12]))
+    first = np.asarray(traj["obs"]["head_image"])[0]          # [B=1, H, W, 3]
+    meta = dict(object="carrot", condition="basic", seed=7, grid_cell=12)
+    eps = [dict(episode_metadata=meta, head_image=first)]
+    assert mod.first_frame_error(env, mod.train_trials(env, eps), eps) == 0
+    other = [dict(episode_metadata=dict(meta, seed=8), head_image=first)]
+    assert mod.first_frame_error(env, mod.train_trials(env, other), other) > 10
