@@ -16,8 +16,9 @@ end-effector map, how far the predicted map's peak lies from the supervised targ
 patches), how often it is within 1.5 patches, the map's value at the target peak against its
 mean, and the mean of the combined map that multiplies the DINOv2 tokens (near 0: the flow
 transformer sees almost no visual features). Whether the chunk reads the cameras at all
-(``image_dependence``): the same frame's chunk with another episode's images. Writes JSON (with
-provenance).
+(``image_dependence``): the same frame's chunk with another episode's images; whether the first
+chunk of an episode beats the mean of the other episodes' first chunks (``start_chunk``: at t = 0
+only the cameras tell the episodes apart). Writes JSON (with provenance).
 """
 
 from __future__ import annotations
@@ -102,6 +103,34 @@ def image_dependence(fn, tok, episodes) -> dict:
     change, scale = float(np.mean(swap)), float(np.mean(demo_diff))
     return dict(frames=len(swap), image_swap_change_rad=change,
                 demo_motion_difference_rad=scale, ratio=change / max(scale, 1e-9))
+
+
+def start_chunk(fn, tok, episodes) -> dict:
+    """Does the first chunk of an episode know where the object is? At t = 0 every episode starts
+    from the same home pose, so only the cameras tell the episodes apart. The policy's chunk
+    (one noise draw) against the demo's, relative to the state (mean |error| of the joint
+    targets, rad), beside a blind reference: the mean of the other episodes' first chunks
+    (leave one out). A policy that reads the scene scores well under the reference; a blind
+    one about equal. Per chunk step 0, 9, 29 too."""
+    if len(episodes) < 2:
+        return dict(episodes=len(episodes))
+    rel = np.stack([actions_lib.to_relative(np.asarray(ep["action"][:30], np.float32),
+                                            np.asarray(ep["state"][0], np.float32))[:, JOINTS]
+                    for ep in episodes])                                   # [E, 30, 7]
+    pol = []
+    for ep in episodes:
+        tokens = jnp.asarray(tok([ep["language_instruction"]]))
+        chunk = np.asarray(fn(frame_obs(ep, 0), tokens, jax.random.PRNGKey(0))[0])[0]
+        pol.append(actions_lib.to_relative(chunk.astype(np.float32),
+                                           np.asarray(ep["state"][0], np.float32))[:, JOINTS])
+    pol = np.stack(pol)
+    loo = (rel.sum(0, keepdims=True) - rel) / (len(rel) - 1)
+    e_pol, e_ref = np.abs(pol - rel).mean((0, 2)), np.abs(loo - rel).mean((0, 2))
+    return dict(episodes=len(episodes), policy_error_rad=float(e_pol.mean()),
+                mean_of_others_error_rad=float(e_ref.mean()),
+                ratio=float(e_pol.mean() / max(e_ref.mean(), 1e-9)),
+                policy_error_at_steps={str(k): float(e_pol[k]) for k in (0, 9, 29)},
+                mean_of_others_error_at_steps={str(k): float(e_ref[k]) for k in (0, 9, 29)})
 
 
 def anchor_scores(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> dict:
@@ -240,6 +269,8 @@ def main(argv=None):
     print(json.dumps(out["anchors"]), flush=True)
     out["image_dependence"] = image_dependence(fn, tok, eps)
     print(json.dumps(out["image_dependence"]), flush=True)
+    out["start_chunk"] = start_chunk(fn, tok, eps)
+    print(json.dumps(out["start_chunk"]), flush=True)
     trials = E.make_trials(env, "basic", a.scenes, targets)
     out["closed_loop"] = closed_loop(env, pol, params, tok, trials)
     if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?

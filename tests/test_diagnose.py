@@ -62,6 +62,30 @@ def test_image_dependence_tells_a_blind_chunk_from_a_seeing_one():
     assert mod.image_dependence(blind, tok, eps[:1]) == {"frames": 0}
 
 
+def test_start_chunk_against_the_mean_of_the_other_episodes():
+    """Episodes whose first chunks are the constants 0, 1, 2 (zero state): the leave-one-out
+    means miss by 1.5, 0, 1.5 (mean 1); a blind chunk of 1 misses by 1, 0, 1 (ratio 2/3); a
+    chunk read off the image (its level) misses by 0."""
+    mod = load_module()
+
+    def episode(level):
+        return dict(language_instruction="pick", state=np.zeros((30, 17), np.float32),
+                    action=np.full((30, 17), level, np.float32),
+                    head_image=np.full((30, 4, 4, 3), level, np.uint8),
+                    wrist_image=np.zeros((30, 4, 4, 3), np.uint8))
+
+    eps = [episode(i) for i in range(3)]
+    tok = lambda texts: np.zeros((len(texts), 3), np.int32)  # noqa: E731
+    blind = lambda o, t, r: (jnp.ones((1, 30, 17)), None)  # noqa: E731
+    seeing = lambda o, t, r: (jnp.zeros((1, 30, 17)) + o["images"][:, 0].mean(), None)  # noqa: E731
+    out = mod.start_chunk(blind, tok, eps)
+    assert np.isclose(out["mean_of_others_error_rad"], 1.0)
+    assert np.isclose(out["policy_error_rad"], 2 / 3) and np.isclose(out["ratio"], 2 / 3)
+    out = mod.start_chunk(seeing, tok, eps)
+    assert out["policy_error_rad"] == 0 and out["ratio"] == 0
+    assert mod.start_chunk(blind, tok, eps[:1]) == {"episodes": 1}
+
+
 @pytest.mark.slow
 def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_path):
     mod = load_module()
@@ -82,6 +106,7 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert 0 <= anc["refine_weight_mean"] <= 1 and anc["refine"]
     assert anc["end"]["pairs"] >= 1 and 0 <= anc["end"]["hit_rate"] <= 1
     assert res["image_dependence"]["frames"] == 0  # one episode: no pair to swap
+    assert res["start_chunk"] == {"episodes": 1}   # nor another episode to average
 
 
 @pytest.mark.slow
