@@ -151,6 +151,28 @@ def test_loader_epoch_covers_every_window_once(written):
     assert loader.state_dict()["epoch"] == 1 and list(loader) == []
 
 
+def test_shuffled_batches_keep_each_window_whole(written):
+    """Every sample of a shuffled epoch (threaded prefetch) carries the images, state and
+    chunk of one and the same step of one episode: found by its end-effector position (unique
+    in the synthetic data), its images and state are that step's."""
+    loader = make_loader(written, drop_remainder=False, num_epochs=1, batch_size=5)
+    ds = loader.dataset
+    where = {tuple(ds[i]["ee_pos"][t]): (i, t) for i in range(len(ds))
+             for t in range(ds.episode_lengths[i])}
+    checked = 0
+    for batch in loader:
+        for k in range(len(batch["ee_pos"])):
+            i, t = where[tuple(batch["ee_pos"][k])]
+            ep = ds[i]
+            np.testing.assert_array_equal(batch["images"][k, 0], ep["head_image"][t])
+            np.testing.assert_array_equal(batch["images"][k, 1], ep["wrist_image"][t])
+            np.testing.assert_allclose(
+                batch["state"][k], stats_lib.normalize(ep["state"][t], ds.stats, "state"),
+                rtol=1e-6, atol=1e-6)
+            checked += 1
+    assert checked == loader.num_windows
+
+
 def test_loader_deterministic_and_resumes_exactly(written):
     n = len(make_loader(written))  # batches per epoch (drop_remainder)
     first = take(iter(make_loader(written)), n + 5)  # crosses an epoch boundary
