@@ -39,7 +39,7 @@ from posa_jax import actions as actions_lib  # noqa: E402
 from posa_jax import anchors as anchors_lib  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
 from posa_jax import policies  # noqa: E402
-from posa_jax.data import windows  # noqa: E402
+from posa_jax.data import generate, windows  # noqa: E402
 from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
@@ -182,24 +182,29 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
 
 def train_trials(env, episodes):
     """The scenes the demos ``episodes`` were recorded in, rebuilt from their metadata (object,
-    seed, grid cell, condition) the way ``posa_jax.data.generate`` built them: (scenes, env
-    keys, object names). The first observation of a rollout from them is the demo's first frame."""
+    seed, grid cell, condition) by the generator's own ``demo_scenes``: (scenes, env keys,
+    object names). The first observation of a rollout from them is the demo's first frame."""
     metas = [ep["episode_metadata"] for ep in episodes]
-    keys = jax.vmap(scene_lib.seed_key)(jnp.asarray([m["seed"] for m in metas], jnp.int32))
-    scenes = []
-    for m, k in zip(metas, keys):
-        prior = scene_lib.make_prior(m["condition"], num_slots=int(env.cfg.num_slots),
+    parts = []
+    for cond in sorted({m["condition"] for m in metas}):
+        idx = [i for i, m in enumerate(metas) if m["condition"] == cond]
+        prior = scene_lib.make_prior(cond, num_slots=int(env.cfg.num_slots),
                                      disk_radius=float(env.cfg.disk_radius))
-        scenes.append(scene_lib.sample(k, prior, objects.index_of(m["object"]),
-                                       m["grid_cell"]))
-    scenes = jax.tree.map(lambda *xs: jnp.stack(xs), *scenes)
-    env_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-    return scenes, env_keys, [m["object"] for m in metas]
+        scenes, keys, _ = jax.jit(generate.demo_scenes, static_argnums=0)(  # as generated
+            prior, jnp.asarray([metas[i]["seed"] for i in idx], jnp.int32),
+            jnp.asarray([objects.index_of(metas[i]["object"]) for i in idx], jnp.int32),
+            jnp.asarray([metas[i]["grid_cell"] for i in idx], jnp.int32))
+        parts.append((idx, scenes, keys))
+    order = np.argsort(np.concatenate([p[0] for p in parts]))   # back to the episodes' order
+    scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs)[order], *[p[k] for p in parts])
+                    for k in (1, 2))
+    return scenes, keys, [m["object"] for m in metas]
 
 
 def first_frame_error(env, trials, episodes) -> float:
     """Largest |pixel difference| (0-255) between the rebuilt scenes' first render and the
-    demos' first head-camera frame: 0 when ``train_trials`` rebuilt the demos' scenes."""
+    demos' first head-camera frame: 0, or a level from float rounding at another batch size,
+    when ``train_trials`` rebuilt the demos' scenes (another seed: ~200)."""
     scenes, env_keys, _ = trials
     st = jax.vmap(env.reset)(env_keys, scenes)
     head = np.asarray(policies.observe_batch(env, st)["images"])[:, 0].astype(np.int32)

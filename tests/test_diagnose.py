@@ -109,11 +109,11 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert res["start_chunk"] == {"episodes": 1}   # nor another episode to average
 
 
-@pytest.mark.slow
 def test_demo_scenes_are_rebuilt_from_metadata():
-    """``train_trials`` rebuilds the scene a demo was generated in from its metadata: the first
-    render matches the generator's first frame exactly; the same metadata with another seed
-    does not."""
+    """``train_trials`` rebuilds each demo's scene and env key from its metadata as the
+    generator built them (``generate.demo_scenes``), conditions mixed and the episodes' order
+    kept; another seed gives another scene."""
+    import jax
     from posa_jax.data import generate
     from posa_jax.sim import objects, scene as scene_lib
     from posa_jax.sim.defaults import sim_config
@@ -121,14 +121,22 @@ def test_demo_scenes_are_rebuilt_from_metadata():
     mod = load_module()
     cfg = sim_config()
     cfg.image_size = 32
+    cfg.render = False
     env = GraspEnv(cfg)
-    prior = scene_lib.make_prior("basic", num_slots=int(cfg.num_slots),
-                                 disk_radius=float(cfg.disk_radius))
-    run = generate.make_batch_fn(env, prior, 1)
-    _, traj = run(jnp.asarray([7]), jnp.asarray([objects.index_of("carrot")]), jnp.asarray([12]))
-    first = np.asarray(traj["obs"]["head_image"])[0]          # [B=1, H, W, 3]
-    meta = dict(object="carrot", condition="basic", seed=7, grid_cell=12)
-    eps = [dict(episode_metadata=meta, head_image=first)]
-    assert mod.first_frame_error(env, mod.train_trials(env, eps), eps) == 0
-    other = [dict(episode_metadata=dict(meta, seed=8), head_image=first)]
-    assert mod.first_frame_error(env, mod.train_trials(env, other), other) > 10
+    metas = [dict(object="carrot", condition="basic", seed=7, grid_cell=12),
+             dict(object="bread", condition="unseen_lighting", seed=9, grid_cell=3),
+             dict(object="bread", condition="basic", seed=8, grid_cell=0)]
+    scenes, keys, names = mod.train_trials(env, [dict(episode_metadata=m) for m in metas])
+    assert names == ["carrot", "bread", "bread"]
+    for b, m in enumerate(metas):
+        prior = scene_lib.make_prior(m["condition"], num_slots=int(cfg.num_slots),
+                                     disk_radius=float(cfg.disk_radius))
+        want, want_keys, _ = generate.demo_scenes(
+            prior, jnp.asarray([m["seed"]]), jnp.asarray([objects.index_of(m["object"])]),
+            jnp.asarray([m["grid_cell"]]))
+        for got_leaf, want_leaf in zip(jax.tree.leaves(scenes), jax.tree.leaves(want)):
+            np.testing.assert_allclose(np.asarray(got_leaf)[b], np.asarray(want_leaf)[0],
+                                       rtol=0, atol=1e-6)  # jit vs eager rounding
+        np.testing.assert_array_equal(np.asarray(keys)[b], np.asarray(want_keys)[0])
+    other, _, _ = mod.train_trials(env, [dict(episode_metadata=dict(metas[0], seed=70))])
+    assert not np.allclose(np.asarray(other.pos)[0], np.asarray(scenes.pos)[0])

@@ -35,15 +35,23 @@ def tasks_from_config(gc, objects_list) -> list[tuple[str, int, int]]:
     return tasks
 
 
+def demo_scenes(prior: scene_lib.ScenePrior, seeds, targets, cells):
+    """The scenes [B] of demos (seeds, target catalog ids, grid cells: [B] int), with the env
+    keys [B] that reset them and the expert's keys [B]. Also how a demo's scene is rebuilt from
+    its metadata (experiments/diagnose_policy.py --demo-scenes)."""
+    keys = jax.vmap(scene_lib.seed_key)(seeds)
+    scenes = jax.vmap(lambda k, t, c: scene_lib.sample(k, prior, t, c))(keys, targets, cells)
+    k_env = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+    return scenes, k_env, k_exp
+
+
 def make_batch_fn(env: GraspEnv, prior: scene_lib.ScenePrior, num_steps: int):
     """jit fn(seeds [B] int, targets [B] int, cells [B] int) -> (final EnvState, traj)."""
     rollout = expert_lib.make_rollout(env, expert_lib.Expert(env), num_steps, with_obs=True)
 
     def run(seeds, targets, cells):
-        keys = jax.vmap(scene_lib.seed_key)(seeds)
-        scenes = jax.vmap(lambda k, t, c: scene_lib.sample(k, prior, t, c))(keys, targets, cells)
-        k_env = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-        k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+        scenes, k_env, k_exp = demo_scenes(prior, seeds, targets, cells)
         return rollout(k_env, k_exp, scenes)
 
     return jax.jit(run)
