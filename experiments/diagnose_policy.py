@@ -11,11 +11,12 @@ evaluation scenes per trained object: end-effector travel per control step (medi
 episode) and the closest approach to the grasp point. The same numbers for the scripted expert
 are the reference. ``--demo-scenes`` also rolls out in the split's own scenes, rebuilt from the
 demos' metadata (with ``--split train``: can it redo what it was trained on?), and says how far
-the end effector strays from the demo's path. Anchor maps on the same demo frames (``anchors``): for the task and the
-end-effector map, how far the predicted map's peak lies from the supervised target's peak (in
-patches), how often it is within 1.5 patches, the map's value at the target peak against its
-mean, and the mean of the combined map that multiplies the DINOv2 tokens (near 0: the flow
-transformer sees almost no visual features). Whether the chunk reads the cameras at all
+the end effector strays from the demo's path (and checks that the first image matches).
+Anchor maps on the same demo frames (``anchors``): for the task and the end-effector map, how
+far the predicted map's peak lies from the supervised target's peak (in patches), how often it
+is within 1.5 patches, the map's value at the target peak against its mean, and the mean of
+the combined map that multiplies the DINOv2 tokens (near 0: the flow transformer sees almost
+no visual features). Whether the chunk reads the cameras at all
 (``image_dependence``): the same frame's chunk with another episode's images; whether the first
 chunk of an episode beats the mean of the other episodes' first chunks (``start_chunk``: at t = 0
 only the cameras tell the episodes apart). Writes JSON (with provenance).
@@ -38,7 +39,6 @@ import numpy as np  # noqa: E402
 from posa_jax import actions as actions_lib  # noqa: E402
 from posa_jax import anchors as anchors_lib  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
-from posa_jax import policies  # noqa: E402
 from posa_jax.data import generate, windows  # noqa: E402
 from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
@@ -180,7 +180,7 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
     return out
 
 
-def train_trials(env, episodes):
+def demo_trials(env, episodes):
     """The scenes the demos ``episodes`` were recorded in, rebuilt from their metadata (object,
     seed, grid cell, condition) by the generator's own ``demo_scenes``: (scenes, env keys,
     object names). The first observation of a rollout from them is the demo's first frame."""
@@ -201,25 +201,17 @@ def train_trials(env, episodes):
     return scenes, keys, [m["object"] for m in metas]
 
 
-def first_frame_error(env, trials, episodes) -> float:
-    """Largest |pixel difference| (0-255) between the rebuilt scenes' first render and the
-    demos' first head-camera frame: 0, or a level from float rounding at another batch size,
-    when ``train_trials`` rebuilt the demos' scenes (another seed: ~200)."""
-    scenes, env_keys, _ = trials
-    st = jax.vmap(env.reset)(env_keys, scenes)
-    head = np.asarray(policies.observe_batch(env, st)["images"])[:, 0].astype(np.int32)
-    demo = np.stack([ep["head_image"][0] for ep in episodes]).astype(np.int32)
-    return float(np.abs(head - demo).max())
-
-
 def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
     """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
-    ``train_trials``. With ``demos`` (the episodes of ``train_trials``) also how far the
-    end effector is from the demo's at control steps 5, 10, 30 and 60 (m, mean)."""
+    ``demo_trials``. With ``demos`` (the episodes of ``demo_trials``) also how far the
+    end effector is from the demo's at control steps 5, 10, 30 and 60 (m, mean), and
+    ``first_frame_error``: the largest |pixel difference| (0-255) between the first head-camera
+    image the policy saw and the demo's (0, or a level of float rounding at another batch size,
+    when the scenes were rebuilt right; another seed: ~200)."""
     sc, keys, names = trials[:3]
     tokens = jnp.asarray(tok([objects.instruction(n) for n in names]))
-    traj = jax.device_get(jax.jit(E.make_rollout(env, pol, int(env.cfg.episode_length)))(
-        params, keys, sc, tokens, jax.random.PRNGKey(0)))
+    rollout = E.make_rollout(env, pol, int(env.cfg.episode_length), record_obs=demos is not None)
+    traj = jax.device_get(jax.jit(rollout)(params, keys, sc, tokens, jax.random.PRNGKey(0)))
     m = E.episode_metrics(traj)
     ee = np.asarray(traj["ee"])                      # [T, B, 3], after each step
     step = np.linalg.norm(np.diff(ee, axis=0), axis=-1)
@@ -229,6 +221,9 @@ def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
                mean_reversals=float(np.mean(m["reversals"])),
                closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
     if demos is not None:
+        seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
+        demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)
+        out["first_frame_error"] = float(np.abs(seen - demo).max())
         out["ee_from_demo_m"] = {str(t): float(np.mean([
             np.linalg.norm(ee[t - 1, b] - ep["ee_pos"][min(t, len(ep["ee_pos"]) - 1)])
             for b, ep in enumerate(demos)])) for t in (5, 10, 30, 60)}
@@ -243,7 +238,8 @@ def main(argv=None):
     ap.add_argument("--split", default="val")
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--samples", type=int, default=4)
-    ap.add_argument("--scenes", type=int, default=4, help="closed-loop scenes per object")
+    ap.add_argument("--scenes", type=int, default=4,
+                    help="closed-loop evaluation scenes per object (0: none)")
     ap.add_argument("--no-expert", action="store_true", help="skip the expert's closed loop")
     ap.add_argument("--demo-scenes", action="store_true",
                     help="also roll out in the scenes of the --split episodes (train: the "
@@ -276,17 +272,17 @@ def main(argv=None):
     print(json.dumps(out["image_dependence"]), flush=True)
     out["start_chunk"] = start_chunk(fn, tok, eps)
     print(json.dumps(out["start_chunk"]), flush=True)
-    trials = E.make_trials(env, "basic", a.scenes, targets)
-    out["closed_loop"] = closed_loop(env, pol, params, tok, trials)
+    if a.scenes > 0:
+        trials = E.make_trials(env, "basic", a.scenes, targets)
+        out["closed_loop"] = closed_loop(env, pol, params, tok, trials)
     if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?
-        demo_trials = train_trials(env, eps)
-        out["demo_scenes_first_frame_error"] = first_frame_error(env, demo_trials, eps)
-        out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok, demo_trials, eps)
-    if not a.no_expert:
+        out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok,
+                                                     demo_trials(env, eps), eps)
+    if a.scenes > 0 and not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]
         out["expert_closed_loop"] = closed_loop(env, expert, None, tok, trials)
-    print(json.dumps({k: out[k] for k in ("closed_loop", "demo_scenes_first_frame_error",
-                                          "demo_scenes_closed_loop", "expert_closed_loop")
+    print(json.dumps({k: out[k] for k in ("closed_loop", "demo_scenes_closed_loop",
+                                          "expert_closed_loop")
                       if k in out}), flush=True)
     path = a.out or os.path.join(a.checkpoint, "diagnose.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -91,16 +91,23 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     mod = load_module()
     out = tmp_path / "diag.json"
     data = pathlib.Path(tiny_checkpoint).parent / "data"
+    # the closed loop in the demo's own scene (batch 1: the cheapest rollout to compile); the
+    # evaluation scenes take the same closed_loop function
     mod.main(["--checkpoint", tiny_checkpoint, "--data-dir", str(data), "--split", "train",
-              "--episodes", "1", "--samples", "2", "--scenes", "1", "--no-expert", "--out", str(out)])
+              "--episodes", "1", "--samples", "2", "--scenes", "0", "--demo-scenes",
+              "--out", str(out)])
     res = json.loads(out.read_text())
     off = res["offline"]
     assert off["frames"] >= 1 and off["joint_error_rad"] > 0 and off["spread_between_draws_rad"] > 0
     assert off["demo_joint_change_per_step_rad"] >= 0
-    loop = res["closed_loop"]  # the expert's reference is skipped here (CI time): the same
-    assert loop["episodes"] >= 1 and 0 <= loop["success_rate"] <= 1  # closed_loop function
+    loop = res["demo_scenes_closed_loop"]
+    assert loop["episodes"] == 1 and 0 <= loop["success_rate"] <= 1
     assert loop["median_ee_travel_per_step_m"] >= 0 and loop["mean_path_length_m"] >= 0
-    assert loop["closest_to_grasp_point_m"] > 0 and "expert_closed_loop" not in res
+    assert loop["closest_to_grasp_point_m"] > 0 and set(loop["ee_from_demo_m"]) == {
+        "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
+    # synthetic demo images are not renders of their scene: the check says so
+    assert loop["first_frame_error"] > 10
+    assert "closed_loop" not in res and "expert_closed_loop" not in res  # --scenes 0
     assert res["commit"] and res["device"] and res["relative_actions"] is True
     anc = res["anchors"]
     assert 0 <= anc["refine_weight_mean"] <= 1 and anc["refine"]
@@ -110,7 +117,7 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
 
 
 def test_demo_scenes_are_rebuilt_from_metadata():
-    """``train_trials`` rebuilds each demo's scene and env key from its metadata as the
+    """``demo_trials`` rebuilds each demo's scene and env key from its metadata as the
     generator built them (``generate.demo_scenes``), conditions mixed and the episodes' order
     kept; another seed gives another scene."""
     import jax
@@ -126,7 +133,7 @@ def test_demo_scenes_are_rebuilt_from_metadata():
     metas = [dict(object="carrot", condition="basic", seed=7, grid_cell=12),
              dict(object="bread", condition="unseen_lighting", seed=9, grid_cell=3),
              dict(object="bread", condition="basic", seed=8, grid_cell=0)]
-    scenes, keys, names = mod.train_trials(env, [dict(episode_metadata=m) for m in metas])
+    scenes, keys, names = mod.demo_trials(env, [dict(episode_metadata=m) for m in metas])
     assert names == ["carrot", "bread", "bread"]
     for b, m in enumerate(metas):
         prior = scene_lib.make_prior(m["condition"], num_slots=int(cfg.num_slots),
@@ -138,5 +145,5 @@ def test_demo_scenes_are_rebuilt_from_metadata():
             np.testing.assert_allclose(np.asarray(got_leaf)[b], np.asarray(want_leaf)[0],
                                        rtol=0, atol=1e-6)  # jit vs eager rounding
         np.testing.assert_array_equal(np.asarray(keys)[b], np.asarray(want_keys)[0])
-    other, _, _ = mod.train_trials(env, [dict(episode_metadata=dict(metas[0], seed=70))])
+    other, _, _ = mod.demo_trials(env, [dict(episode_metadata=dict(metas[0], seed=70))])
     assert not np.allclose(np.asarray(other.pos)[0], np.asarray(scenes.pos)[0])
