@@ -169,6 +169,9 @@ def test_shuffled_batches_keep_each_window_whole(written):
             np.testing.assert_allclose(
                 batch["state"][k], stats_lib.normalize(ep["state"][t], ds.stats, "state"),
                 rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(   # the chunk's first action is the step's own
+                batch["actions"][k, 0], stats_lib.normalize(ep["action"][t], ds.stats, "action"),
+                rtol=1e-6, atol=1e-6)
             checked += 1
     assert checked == loader.num_windows
 
