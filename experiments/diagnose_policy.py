@@ -62,6 +62,12 @@ def frame_obs(ep, t: int, state_of=None) -> dict:
                 state=jnp.asarray((ep if state_of is None else state_of)["state"][t][None]))
 
 
+def joint_motion(chunk, ep, t: int) -> np.ndarray:
+    """Joint targets [30, 7] of an absolute chunk [30, 17], relative to episode ep's state at t."""
+    return actions_lib.to_relative(np.asarray(chunk, np.float32),
+                                   np.asarray(ep["state"][t], np.float32))[:, JOINTS]
+
+
 def offline(fn, tok, episodes, samples: int) -> dict:
     err, spread, jit, demo_jit = [], [], [], []
     for ep in episodes:
@@ -94,9 +100,7 @@ def image_dependence(fn, tok, episodes) -> dict:
             chunks = [np.asarray(fn(frame_obs(ep, t, state_of=a), tokens,
                                     jax.random.PRNGKey(0))[0])[0] for ep in (a, b)]
             swap.append(np.abs(chunks[0][:, JOINTS] - chunks[1][:, JOINTS]).mean())
-            motion = [actions_lib.to_relative(np.asarray(ep["action"][t:t + 30], np.float32),
-                                              np.asarray(ep["state"][t], np.float32))[:, JOINTS]
-                      for ep in (a, b)]
+            motion = [joint_motion(ep["action"][t:t + 30], ep, t) for ep in (a, b)]
             demo_diff.append(np.abs(motion[0] - motion[1]).mean())
     if not swap:
         return dict(frames=0)
@@ -114,15 +118,12 @@ def start_chunk(fn, tok, episodes) -> dict:
     one about equal. Per chunk step 0, 9, 29 too."""
     if len(episodes) < 2:
         return dict(episodes=len(episodes))
-    rel = np.stack([actions_lib.to_relative(np.asarray(ep["action"][:30], np.float32),
-                                            np.asarray(ep["state"][0], np.float32))[:, JOINTS]
-                    for ep in episodes])                                   # [E, 30, 7]
+    rel = np.stack([joint_motion(ep["action"][:30], ep, 0) for ep in episodes])  # [E, 30, 7]
     pol = []
     for ep in episodes:
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
         chunk = np.asarray(fn(frame_obs(ep, 0), tokens, jax.random.PRNGKey(0))[0])[0]
-        pol.append(actions_lib.to_relative(chunk.astype(np.float32),
-                                           np.asarray(ep["state"][0], np.float32))[:, JOINTS])
+        pol.append(joint_motion(chunk, ep, 0))
     pol = np.stack(pol)
     loo = (rel.sum(0, keepdims=True) - rel) / (len(rel) - 1)
     e_pol, e_ref = np.abs(pol - rel).mean((0, 2)), np.abs(loo - rel).mean((0, 2))
