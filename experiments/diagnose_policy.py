@@ -55,6 +55,9 @@ def chunk_fn(pol, params):
     return jax.jit(lambda o, t, r: pol.chunk(params, o, t, r))
 
 
+_demo_scenes = jax.jit(generate.demo_scenes, static_argnums=0)  # compiled, as the generator runs it
+
+
 def frame_obs(ep, t: int, state_of=None) -> dict:
     """The policy's observation (batch of 1) at step t of a decoded episode: head and wrist
     images [1, 2, H, W, 3] and the state [1, S] (of episode ``state_of`` when given)."""
@@ -186,19 +189,14 @@ def demo_trials(env, episodes):
     seed, grid cell, condition) by the generator's own ``demo_scenes``: (scenes, env keys,
     object names). The first observation of a rollout from them is the demo's first frame."""
     metas = [ep["episode_metadata"] for ep in episodes]
-    parts = []
-    for cond in sorted({m["condition"] for m in metas}):
-        idx = [i for i, m in enumerate(metas) if m["condition"] == cond]
-        prior = scene_lib.make_prior(cond, num_slots=int(env.cfg.num_slots),
-                                     disk_radius=float(env.cfg.disk_radius))
-        scenes, keys, _ = jax.jit(generate.demo_scenes, static_argnums=0)(  # as generated
-            prior, jnp.asarray([metas[i]["seed"] for i in idx], jnp.int32),
-            jnp.asarray([objects.index_of(metas[i]["object"]) for i in idx], jnp.int32),
-            jnp.asarray([metas[i]["grid_cell"] for i in idx], jnp.int32))
-        parts.append((idx, scenes, keys))
-    order = np.argsort(np.concatenate([p[0] for p in parts]))   # back to the episodes' order
-    scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs)[order], *[p[k] for p in parts])
-                    for k in (1, 2))
+    parts = [_demo_scenes(  # one demo at a time: one compile per condition
+        scene_lib.make_prior(m["condition"], num_slots=int(env.cfg.num_slots),
+                             disk_radius=float(env.cfg.disk_radius)),
+        jnp.asarray([m["seed"]], jnp.int32),
+        jnp.asarray([objects.index_of(m["object"])], jnp.int32),
+        jnp.asarray([m["grid_cell"]], jnp.int32)) for m in metas]
+    scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs), *[p[k] for p in parts])
+                    for k in (0, 1))
     return scenes, keys, [m["object"] for m in metas]
 
 

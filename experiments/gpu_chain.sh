@@ -10,8 +10,9 @@
 # (extra --config.* flags), TRAIN_SECONDS (time budget of this call's training), EVAL (flags
 # for posa_jax.evaluate; empty = no evaluation), RESULTS (where logs, plots and tables are
 # copied, default $RUN/results), DIAGNOSE (seconds for experiments/diagnose_policy.py on the
-# DIAGNOSE_SPLIT (default val) split, after the evaluation: chunk errors, anchor-map quality, a short closed loop; default 120,
-# 0 = skip; its failure does not stop the chain).
+# DIAGNOSE_SPLIT split, default val, after the evaluation: chunk errors, anchor-map quality, a
+# short closed loop in evaluation scenes and in the demos' own; default 120, 0 = skip; its
+# failure does not stop the chain).
 set -uo pipefail
 : "${CONFIG:?set CONFIG}" "${RUN:?set RUN}"
 DATA=${DATA:-runs/data}
@@ -58,7 +59,8 @@ fi
 if [ "${DIAGNOSE:-120}" -gt 0 ]; then
   log "diagnosing (at most ${DIAGNOSE:-120} s)"
   timeout "${DIAGNOSE:-120}" python experiments/diagnose_policy.py --checkpoint "$RUN" \
-    --data-dir "$DATA" --split ${DIAGNOSE_SPLIT:-val} --episodes 5 --scenes 2 --no-expert --demo-scenes \
+    --data-dir "$DATA" --split "${DIAGNOSE_SPLIT:-val}" --episodes 5 --scenes 2 --no-expert \
+    --demo-scenes \
     --out "$RESULTS/diagnose.json" >"$RESULTS/diagnose.log" 2>&1 || log "diagnose: rc $?"
   tail -n 4 "$RESULTS/diagnose.log"
 fi
