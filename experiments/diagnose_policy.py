@@ -43,7 +43,7 @@ from posa_jax.data import generate, windows  # noqa: E402
 from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.sim import objects, scene as scene_lib  # noqa: E402
+from posa_jax.sim import expert as expert_lib, objects, scene as scene_lib  # noqa: E402
 from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
@@ -112,13 +112,19 @@ def image_dependence(fn, tok, episodes) -> dict:
                 demo_motion_difference_rad=scale, ratio=change / max(scale, 1e-9))
 
 
-def start_chunk(fn, tok, episodes) -> dict:
+def start_chunk(fn, tok, episodes, resampled=None) -> dict:
     """Does the first chunk of an episode know where the object is? At t = 0 every episode starts
-    from the same home pose, so only the cameras tell the episodes apart. The policy's chunk
+    near the same home pose, so only the cameras tell the episodes apart. The policy's chunk
     (one noise draw) against the demo's, relative to the state (mean |error| of the joint
-    targets, rad), beside a blind reference: the mean of the other episodes' first chunks
-    (leave one out). A policy that reads the scene scores well under the reference; a blind
-    one about equal. Per chunk step 0, 9, 29 too."""
+    targets, rad), beside two blind references: the mean of the other episodes' first chunks
+    (leave one out), and another episode's first chunk (the mean over pairs: a sampler that
+    ignores the scene). Per chunk step 0, 9, 29 too.
+
+    The expert draws its speeds, heights and jitter per episode, so even a policy that knows the
+    scene cannot match the demo exactly. ``resampled`` [D, E, 30, 7]: the expert's own first
+    chunks in the same scenes with other expert keys (``expert_first_chunks``) give that floor:
+    ``expert_resampled_error_rad``, and ``scene_use`` = (other episode - policy) / (other
+    episode - expert resampled): 1 reads the scene as well as the expert, 0 is blind."""
     if len(episodes) < 2:
         return dict(episodes=len(episodes))
     rel = np.stack([joint_motion(ep["action"][:30], ep, 0) for ep in episodes])  # [E, 30, 7]
@@ -128,13 +134,39 @@ def start_chunk(fn, tok, episodes) -> dict:
         chunk = np.asarray(fn(frame_obs(ep, 0), tokens, jax.random.PRNGKey(0))[0])[0]
         pol.append(joint_motion(chunk, ep, 0))
     pol = np.stack(pol)
-    loo = (rel.sum(0, keepdims=True) - rel) / (len(rel) - 1)
+    n = len(rel)
+    loo = (rel.sum(0, keepdims=True) - rel) / (n - 1)
     e_pol, e_ref = np.abs(pol - rel).mean((0, 2)), np.abs(loo - rel).mean((0, 2))
-    return dict(episodes=len(episodes), policy_error_rad=float(e_pol.mean()),
-                mean_of_others_error_rad=float(e_ref.mean()),
-                ratio=float(e_pol.mean() / max(e_ref.mean(), 1e-9)),
-                policy_error_at_steps={str(k): float(e_pol[k]) for k in (0, 9, 29)},
-                mean_of_others_error_at_steps={str(k): float(e_ref[k]) for k in (0, 9, 29)})
+    pairs = np.abs(rel[:, None] - rel[None]).mean(-1)                      # [E, E, 30]
+    e_other = pairs.sum((0, 1)) / (n * (n - 1))                            # the diagonal is 0
+    out = dict(episodes=n, policy_error_rad=float(e_pol.mean()),
+               mean_of_others_error_rad=float(e_ref.mean()),
+               ratio=float(e_pol.mean() / max(e_ref.mean(), 1e-9)),
+               other_episode_error_rad=float(e_other.mean()),
+               policy_error_at_steps={str(k): float(e_pol[k]) for k in (0, 9, 29)},
+               mean_of_others_error_at_steps={str(k): float(e_ref[k]) for k in (0, 9, 29)})
+    if resampled is not None:
+        floor = float(np.abs(np.asarray(resampled) - rel[None]).mean())
+        out.update(expert_resampled_error_rad=floor, expert_draws=int(len(resampled)),
+                   scene_use=float((e_other.mean() - e_pol.mean())
+                                   / max(e_other.mean() - floor, 1e-9)))
+    return out
+
+
+def expert_first_chunks(env, episodes, draws: int, steps: int = 30) -> np.ndarray:
+    """The scripted expert's first ``steps`` joint targets in each demo's own scene and start
+    state (``demo_trials``), relative to that state, with ``draws`` expert keys other than the
+    demo's: [draws, E, steps, 7]. Their spread around the demo's is what the expert's own
+    per-episode randomness leaves unpredictable."""
+    scenes, k_env, _ = demo_trials(env, episodes)
+    rollout = jax.jit(expert_lib.make_rollout(env, expert_lib.Expert(env), steps,
+                                              with_obs=False))
+    out = []
+    for d in range(draws):
+        k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 1000 + d))(k_env)
+        acts = np.asarray(rollout(k_env, k_exp, scenes)[1]["action"])      # [steps, E, 17]
+        out.append([joint_motion(acts[:, e], ep, 0) for e, ep in enumerate(episodes)])
+    return np.asarray(out, np.float32)
 
 
 def anchor_scores(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> dict:
@@ -245,6 +277,9 @@ def main(argv=None):
                          "scenes it was trained on)")
     ap.add_argument("--replan-every", type=int, default=0,
                     help="control steps between chunks in closed loop (0: the config's)")
+    ap.add_argument("--expert-draws", type=int, default=0,
+                    help="start_chunk's floor: the expert's first chunks in the demos' scenes "
+                         "with this many other expert keys (0: none)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     cfg, folder = E.load_checkpoint(a.checkpoint)
@@ -269,7 +304,9 @@ def main(argv=None):
     print(json.dumps(out["anchors"]), flush=True)
     out["image_dependence"] = image_dependence(fn, tok, eps)
     print(json.dumps(out["image_dependence"]), flush=True)
-    out["start_chunk"] = start_chunk(fn, tok, eps)
+    resampled = expert_first_chunks(env, eps, a.expert_draws) if a.expert_draws > 0 and \
+        len(eps) > 1 else None
+    out["start_chunk"] = start_chunk(fn, tok, eps, resampled)
     print(json.dumps(out["start_chunk"]), flush=True)
     if a.scenes > 0:
         trials = E.make_trials(env, "basic", a.scenes, targets)

@@ -60,7 +60,7 @@ if [ "${DIAGNOSE:-120}" -gt 0 ]; then
   log "diagnosing (at most ${DIAGNOSE:-120} s)"
   timeout "${DIAGNOSE:-120}" python experiments/diagnose_policy.py --checkpoint "$RUN" \
     --data-dir "$DATA" --split "${DIAGNOSE_SPLIT:-val}" --episodes 5 --scenes 2 --no-expert \
-    --demo-scenes \
+    --demo-scenes --expert-draws "${EXPERT_DRAWS:-4}" \
     --out "$RESULTS/diagnose.json" >"$RESULTS/diagnose.log" 2>&1 || log "diagnose: rc $?"
   tail -n 4 "$RESULTS/diagnose.log"
 fi

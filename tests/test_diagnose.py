@@ -65,7 +65,8 @@ def test_image_dependence_tells_a_blind_chunk_from_a_seeing_one():
 def test_start_chunk_against_the_mean_of_the_other_episodes():
     """Episodes whose first chunks are the constants 0, 1, 2 (zero state): the leave-one-out
     means miss by 1.5, 0, 1.5 (mean 1); a blind chunk of 1 misses by 1, 0, 1 (ratio 2/3); a
-    chunk read off the image (its level) misses by 0."""
+    chunk read off the image (its level) misses by 0. With the expert's resampled chunks, the
+    scene_use score against a blind sampler (another episode's chunk)."""
     mod = load_module()
 
     def episode(level):
@@ -81,9 +82,18 @@ def test_start_chunk_against_the_mean_of_the_other_episodes():
     out = mod.start_chunk(blind, tok, eps)
     assert np.isclose(out["mean_of_others_error_rad"], 1.0)
     assert np.isclose(out["policy_error_rad"], 2 / 3) and np.isclose(out["ratio"], 2 / 3)
+    # another episode's chunk misses by |i - j| over the 6 ordered pairs: 8 / 6
+    assert np.isclose(out["other_episode_error_rad"], 4 / 3) and "scene_use" not in out
     out = mod.start_chunk(seeing, tok, eps)
     assert out["policy_error_rad"] == 0 and out["ratio"] == 0
     assert mod.start_chunk(blind, tok, eps[:1]) == {"episodes": 1}
+    # an expert resampled 0.5 off the demo in every draw: floor 0.5; the image-reading chunk
+    # scores scene_use (4/3 - 0) / (4/3 - 1/2) = 1.6, the constant one (4/3 - 2/3) / (5/6) = 0.8
+    resampled = np.full((2, 3, 30, 7), 0.5, np.float32) + np.arange(3)[None, :, None, None]
+    out = mod.start_chunk(seeing, tok, eps, resampled)
+    assert np.isclose(out["expert_resampled_error_rad"], 0.5) and out["expert_draws"] == 2
+    assert np.isclose(out["scene_use"], 1.6)
+    assert np.isclose(mod.start_chunk(blind, tok, eps, resampled)["scene_use"], 0.8)
 
 
 @pytest.mark.slow
