@@ -20,6 +20,11 @@
 # for the whole evaluate command; the chain 461 s. Calls of at most 10 minutes:
 #   T_SIM=0 T_POLICY=0 T_TASKS=0 T_CHAIN=560 TRAIN_SECONDS=250 EVAL="--trials 34" \
 #     bash experiments/gpu_results.sh     # up to 6000 steps + 5 conditions x >= 100 trials
+#   T_SIM=0 T_POLICY=0 T_TASKS=0 T_CHAIN=540 TRAIN_SECONDS=260 EVAL="--conditions basic --trials 10" \
+#     DIAGNOSE=90 DIAGNOSE_SPLIT=train TRAIN_ARGS="--config.train.num_steps=20000 \
+#     --config.optim.total_steps=20000 --config.optim.warmup_steps=500 \
+#     --config.optim.anchor_warmup_steps=1000 --config.train.checkpoint_every=5000 \
+#     --config.train.val_every=5000" bash experiments/gpu_results.sh   # does it read the scene?
 #   T_SIM=0 T_CHAIN=0 T_TASKS=0 T_POLICY=400 POLICY_ARGS="--only call1,train,call1_unrolled,call1_nocache" \
 #     bash experiments/gpu_results.sh     # the paper config's call and train step
 set -uo pipefail

@@ -100,10 +100,12 @@ def base_config() -> ml_collections.ConfigDict:
     lo.flow_beta_b = 1.0
     lo.flow_t_min = 0.001
     lo.flow_t_max = 1.0
-    # The paper's Beta(1.5, 1) comes from openpi/SmolVLA, whose t = 1 is noise; in the paper's
-    # own equation tau = 1 is data. False reads the paper literally (more mass near data);
-    # True samples 1 - tau (more mass near noise, openpi's emphasis).
-    lo.flow_time_mirror = False
+    # The paper's Beta(1.5, 1) comes from pi0/openpi/SmolVLA, whose Beta favours noisy times
+    # (their t = 1 is noise); in the paper's own equation tau = 1 is data. True (default)
+    # samples 1 - tau: more mass near noise, pi0's emphasis, where the chunk's dependence on
+    # the observation is learned. False reads the table literally (more mass near data); on
+    # the CPU models it learns far less of the scene (experiments/results/flow_time_cpu.json).
+    lo.flow_time_mirror = True
     lo.flow_steps = 10             # Euler steps at inference
     # Ablations (paper Table 4): each switch removes one piece from the computed graph.
     lo.use_anchor_loss = True

@@ -38,8 +38,9 @@ Decisions
   tau ~ Beta(1.5, 1) on [0.001, 1] (the openpi / LeRobot-SmolVLA setting). Those code bases use
   the opposite convention (t = 1 is noise), where Beta(1.5, 1) favours *noisy* times; read
   literally in the paper's convention it favours *clean* times. ``sample_flow_time`` does the
-  literal reading by default and the openpi-equivalent with ``mirror=True``; keep it a config
-  switch.
+  literal reading with ``mirror=False`` and the openpi-equivalent with ``mirror=True``, which
+  is the config's default (``config.loss.flow_time_mirror``: the literal reading learns far
+  less of the scene, ``experiments/results/flow_time_cpu.json``).
 """
 
 from __future__ import annotations
