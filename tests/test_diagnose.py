@@ -129,7 +129,7 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
 def test_demo_scenes_are_rebuilt_from_metadata():
     """``demo_trials`` rebuilds each demo's scene and env key from its metadata as the
     generator built them (``generate.demo_scenes``), conditions mixed and the episodes' order
-    kept; another seed gives another scene."""
+    kept; another seed gives another scene. ``expert_first_chunks`` reruns the expert there."""
     import jax
     from posa_jax.data import generate
     from posa_jax.sim import objects, scene as scene_lib
@@ -137,7 +137,6 @@ def test_demo_scenes_are_rebuilt_from_metadata():
     from posa_jax.sim.env import GraspEnv
     mod = load_module()
     cfg = sim_config()
-    cfg.image_size = 32
     cfg.render = False
     env = GraspEnv(cfg)
     metas = [dict(object="carrot", condition="basic", seed=7, grid_cell=12),
@@ -157,3 +156,14 @@ def test_demo_scenes_are_rebuilt_from_metadata():
         np.testing.assert_array_equal(np.asarray(keys)[b], np.asarray(want_keys)[0])
     other, _, _ = mod.demo_trials(env, [dict(episode_metadata=dict(metas[0], seed=70))])
     assert not np.allclose(np.asarray(other.pos)[0], np.asarray(scenes.pos)[0])
+
+    # the expert rerun from each demo's own start state with other keys (start_chunk's floor)
+    start = jax.vmap(env.reset)(keys, scenes)
+    state = np.asarray(jax.vmap(lambda s: env.proprio(s.data)[0])(start))
+    eps = [dict(episode_metadata=m, state=state[b][None]) for b, m in enumerate(metas)]
+    # 3 envs, 130 steps, no rendering: the rollout tests/test_sim_physics.py compiles (one
+    # compile in the session's persistent cache serves both)
+    chunks = mod.expert_first_chunks(env, eps, draws=2, steps=130)
+    assert chunks.shape == (2, 3, 130, 7) and np.isfinite(chunks).all()
+    assert np.abs(chunks[:, :, 0]).max() < 0.3   # relative to the start state (absolute: ~2)
+    assert not np.allclose(chunks[0], chunks[1])   # other expert keys, other draws
