@@ -1,7 +1,8 @@
 """Shared test setup: import posa_jax first so its XLA CPU flag is set before JAX starts, pick
 MuJoCo's off-screen GL backend before anything imports mujoco, and give the session one fresh
-persistent compilation cache (the CLI subprocesses the tests start inherit it), so a program
-compiled by one test is loaded by the next instead of compiled again."""
+persistent compilation cache (the pytest-xdist workers and the CLI subprocesses the tests start
+inherit it through the environment), so a program compiled by one test is loaded by the next
+instead of compiled again."""
 
 import atexit
 import os
@@ -9,9 +10,10 @@ import shutil
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
-_CACHE = tempfile.mkdtemp(prefix="posa_test_xla_")
-os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
-atexit.register(shutil.rmtree, _CACHE, True)
+if "POSA_TEST_XLA_CACHE" not in os.environ:  # the first process (pytest-xdist: the controller)
+    os.environ["POSA_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="posa_test_xla_")
+    atexit.register(shutil.rmtree, os.environ["POSA_TEST_XLA_CACHE"], True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["POSA_TEST_XLA_CACHE"]
 
 import posa_jax  # noqa: E402,F401  (sets XLA_FLAGS for MJX on CPU)
 from posa_jax import compile_cache  # noqa: E402

@@ -158,7 +158,7 @@ def test_demo_scenes_are_rebuilt_from_metadata():
     assert not np.allclose(np.asarray(other.pos)[0], np.asarray(scenes.pos)[0])
 
     # the expert rerun from each demo's own start state with other keys (start_chunk's floor)
-    start = jax.vmap(env.reset)(keys, scenes)
+    start = jax.jit(jax.vmap(env.reset))(keys, scenes)   # eager: 3x longer
     state = np.asarray(jax.vmap(lambda s: env.proprio(s.data)[0])(start))
     eps = [dict(episode_metadata=m, state=state[b][None]) for b, m in enumerate(metas)]
     # 3 envs, 130 steps, no rendering: the rollout tests/test_sim_physics.py compiles (one
