@@ -69,6 +69,9 @@ def base_config() -> ml_collections.ConfigDict:
     m.action_dim = 17
     m.chunk = 30                   # action chunk H
     m.relative_actions = False     # chunks relative to the observed state (posa_jax.actions)
+    # relative chunks normalised per chunk step k (stats ``relative_action_steps``), not one
+    # scale per dimension: the executed first steps then span the unit range the later ones do
+    m.chunk_step_stats = False
     m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
@@ -192,6 +195,9 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if reduction not in FOCAL_REDUCTIONS:
         raise ValueError(f"config.loss.focal_reduction={reduction!r}; valid: "
                          f"{', '.join(FOCAL_REDUCTIONS)}")
+    if m.get("chunk_step_stats", False) and not m.relative_actions:
+        raise ValueError("config.model.chunk_step_stats=True normalises relative action "
+                         "chunks per step; set config.model.relative_actions=True as well")
     if m.vision_backbone not in BACKBONES:
         raise ValueError(f"config.model.vision_backbone={m.vision_backbone!r}; valid: {BACKBONES}")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):

@@ -36,14 +36,15 @@ def observe_batch(env, env_states) -> dict:
     return obs
 
 
-def decode_chunk(acts, state, stats: dict, relative: bool):
+def decode_chunk(acts, state, stats: dict, relative: bool, chunk_steps: bool = False):
     """The network's normalised chunk [..., T, A] -> raw actions the env executes [..., T, A]:
-    unnormalised (``relative_action`` statistics, then added to ``reference(state)`` of the raw
-    observed state [..., 17], when ``relative``; else the ``action`` statistics), the gripper
-    command thresholded at 0.5. The inverse of what the loader does to a demo's chunk."""
+    unnormalised (``relative_action`` statistics, or the per-step ``relative_action_steps``
+    with ``chunk_steps``, then added to ``reference(state)`` of the raw observed state
+    [..., 17], when ``relative``; else the ``action`` statistics), the gripper command
+    thresholded at 0.5. The inverse of what the loader does to a demo's chunk."""
     if relative:
-        raw = actions_lib.to_absolute(stats_lib.unnormalize(acts, stats, "relative_action"),
-                                      state)
+        key = "relative_action_steps" if chunk_steps else "relative_action"
+        raw = actions_lib.to_absolute(stats_lib.unnormalize(acts, stats, key), state)
     else:
         raw = stats_lib.unnormalize(acts, stats, "action")
     # the demos' gripper command is binary (open 0 / closed 1): a sampled 0.6 would half-
@@ -59,8 +60,11 @@ class LearnedPolicy:
         if not 1 <= replan_every <= chunk:
             raise ValueError(f"replan_every={replan_every} must be in [1, chunk={chunk}]")
         self.relative = bool(model.config.model.get("relative_actions", False))
+        self.chunk_steps = bool(model.config.model.get("chunk_step_stats", False))
         if self.relative:
             stats_lib.require_relative(stats, "the checkpoint's statistics")
+        if self.chunk_steps:
+            stats_lib.require_chunk_steps(stats, chunk, "the checkpoint's statistics")
         self.env, self.model, self.stats = env, model, stats
         self.k, self.flow_steps = int(replan_every), flow_steps
         self.name = "posa"
@@ -72,7 +76,8 @@ class LearnedPolicy:
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,
                                               return_encoding=True)
         maps = jax.nn.sigmoid(enc["anchor_logits"])
-        return decode_chunk(acts, obs["state"], self.stats, self.relative), maps
+        return decode_chunk(acts, obs["state"], self.stats, self.relative,
+                            self.chunk_steps), maps
 
     def init(self, params, rng, env_states, tokens):
         b = tokens.shape[0]

@@ -76,7 +76,8 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
                           block_episodes=config.data.block_episodes,
                           prefetch=config.data.prefetch, num_shards=jax.process_count(),
                           shard_index=jax.process_index(),
-                          relative=bool(config.model.relative_actions))
+                          relative=bool(config.model.relative_actions),
+                          chunk_steps=bool(config.model.get("chunk_step_stats", False)))
     return ds, loader
 
 

@@ -195,6 +195,10 @@ def test_bad_inputs_name_the_field(tiny):
     cfg.model.refine = "both"
     with pytest.raises(ValueError, match="refine"):
         validate_config(cfg)
+    cfg = config.copy_and_resolve_references()
+    cfg.model.chunk_step_stats, cfg.model.relative_actions = True, False
+    with pytest.raises(ValueError, match="chunk_step_stats=True.*relative_actions=True"):
+        validate_config(cfg)
 
 
 def test_paper_config_policy_call_cpu():

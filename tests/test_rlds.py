@@ -179,5 +179,5 @@ def test_normalize_round_trip_and_floor():
     np.testing.assert_allclose(stats_lib.normalize(np.float32([[2.0, 5.002]]), stats, "state"),
                                [[0.0, 2.0]], rtol=1e-3)  # the floor, not a zero std
     np.testing.assert_allclose(stats_lib.unnormalize(y, stats, "state"), x, rtol=1e-6)
-    with pytest.raises(ValueError, match="width 3 but the statistics have 2"):
+    with pytest.raises(ValueError, match=r"trailing shape \(3,\) but the statistics have \(2,\)"):
         stats_lib.normalize(np.zeros((3,), np.float32), stats, "action")

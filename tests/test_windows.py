@@ -112,11 +112,53 @@ def test_relative_action_chunks(written, episodes):
         windows.prepare_episode(ds[0], no_rel, ByteTokenizer(context_length=48), relative=True)
 
 
+def test_chunk_step_statistics(written, episodes):
+    """model.chunk_step_stats: ``relative_action_steps`` holds one mean and std per chunk step
+    k over the same (t, k) pairs (so its k-average of means is the per-dimension mean); a
+    window's chunk normalised with them has, over all windows, mean 0 and std 1 at every k
+    (where the std is above the floor), and ``decode_chunk`` inverts it; statistics without
+    the entry, or for another chunk length, are refused with the fix."""
+    from posa_jax import actions as actions_lib
+    from posa_jax.data import stats as stats_lib
+    from posa_jax.policies import decode_chunk
+    ds = rlds.load_dataset(written[0])
+    stats = ds.stats
+    train = [episodes[i] for i in source_index(written[1])["train"]]
+    pairs = np.concatenate([actions_lib.relative_chunks(e["state"], e["action"], 30).reshape(
+        len(e["action"]), 30, -1) for e in train])                            # [N, K, A]
+    steps = stats["relative_action_steps"]
+    assert np.asarray(steps["std"]).shape == (30, 17)
+    np.testing.assert_allclose(steps["std"], pairs.std(0), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.mean(steps["mean"], 0), stats["relative_action"]["mean"],
+                               rtol=1e-5, atol=1e-7)
+    tok = ByteTokenizer(context_length=48)
+    ws, raws, states = [], [], []
+    for i, e in enumerate(train):
+        prep = windows.prepare_episode(ds[i], stats, tok, relative=True, chunk_steps=True)
+        for t in range(len(e["action"])):
+            ws.append(windows.window_at(prep, t)["actions"])
+            raws.append(e["action"][windows.chunk_indices(t, len(e["action"]))[0]])
+            states.append(e["state"][t])
+    ws = np.stack(ws)                                                         # [N, K, A]
+    moving = np.asarray(steps["std"]) > stats["std_floor"]
+    np.testing.assert_allclose(ws.mean(0)[moving], 0.0, atol=1e-4)
+    np.testing.assert_allclose(ws.std(0)[moving], 1.0, rtol=1e-4)
+    back = np.asarray(decode_chunk(ws, np.stack(states), stats, True, chunk_steps=True))
+    np.testing.assert_allclose(back[..., :-1], np.stack(raws)[..., :-1], atol=5e-6)
+    no_steps = {k: v for k, v in stats.items() if k != "relative_action_steps"}
+    with pytest.raises(ValueError, match="no 'relative_action_steps'.*chunk_step_stats=False"):
+        make_loader(written, relative=True, chunk_steps=True, stats=no_steps)
+    with pytest.raises(ValueError, match="chunks of 30 steps, the model's chunk is 20"):
+        stats_lib.require_chunk_steps(stats, 20)
+    with pytest.raises(ValueError, match="needs relative=True"):
+        make_loader(written, chunk_steps=True)
+
+
 def make_loader(written, **kw):
     ds = rlds.load_dataset(written[0])
-    args = dict(batch_size=8, seed=5, block_episodes=2, prefetch=2)
+    args = dict(batch_size=8, seed=5, block_episodes=2, prefetch=2, stats=ds.stats)
     args.update(kw)
-    return windows.WindowLoader(ds, ByteTokenizer(context_length=48), ds.stats, **args)
+    return windows.WindowLoader(ds, ByteTokenizer(context_length=48), **args)
 
 
 def take(iterator, n):

@@ -6,10 +6,14 @@ checkpoint so a policy is always unnormalised with the statistics it was trained
     {"format": 1, "split": "train", "num_episodes": N, "num_steps": M, "std_floor": 1e-3,
      "state":  {"mean": [S], "std": [S], "min": [S], "max": [S], "q01": [S], "q99": [S]},
      "action": {... [A] ...},
-     "relative_action": {... [A] ...}}
+     "relative_action": {... [A] ...}, "relative_action_steps": {... [K][A] ...}}
 
 ``relative_action`` (``posa_jax.actions``) covers every (step t, chunk offset k) pair the loader
 builds: action[t + k] minus the state at t in action layout, for k < ``chunk``.
+``relative_action_steps`` holds the same pairs per chunk offset k (fields [chunk][A]): a
+relative target one step ahead spreads over millimetres, one 29 steps ahead over decimetres,
+so one scale per dimension leaves the first steps of a chunk (the ones executed before the
+next replan) at a few hundredths of a unit (``config.model.chunk_step_stats``).
 
 Statistics are per dimension over every step of the episodes given, in float64, then stored
 as JSON floats (``std`` is the population standard deviation, ``q01``/``q99`` the 1st/99th
@@ -37,14 +41,16 @@ FORMAT = 1
 FIELDS = ("mean", "std", "min", "max", "q01", "q99")
 
 
-def array_stats(x: np.ndarray) -> dict[str, list[float]]:
-    """x [N, D] -> {mean, std, min, max, q01, q99}: lists of D floats (computed in float64)."""
+def array_stats(x: np.ndarray) -> dict[str, list]:
+    """x [N, D] (or [N, K, D]) -> {mean, std, min, max, q01, q99} over N: (nested) lists of
+    floats [D] (or [K][D]), computed in float64."""
     x = np.asarray(x, np.float64)
-    if x.ndim != 2 or x.shape[0] == 0:
-        raise ValueError(f"statistics need a non-empty [N, D] array, got shape {x.shape}")
+    if x.ndim not in (2, 3) or x.shape[0] == 0:
+        raise ValueError(f"statistics need a non-empty [N, D] or [N, K, D] array, got shape "
+                         f"{x.shape}")
     values = {"mean": x.mean(0), "std": x.std(0), "min": x.min(0), "max": x.max(0),
               "q01": np.quantile(x, 0.01, axis=0), "q99": np.quantile(x, 0.99, axis=0)}
-    return {k: [float(v) for v in values[k]] for k in FIELDS}
+    return {k: values[k].tolist() for k in FIELDS}
 
 
 def compute_stats(episodes: Sequence[Mapping[str, Any]], split: str = "train",
@@ -61,8 +67,10 @@ def compute_stats(episodes: Sequence[Mapping[str, Any]], split: str = "train",
            "action": array_stats(np.concatenate(actions))}
     if states[0].shape[-1] == actions_lib.STATE_DIM and actions[0].shape[-1] == \
             actions_lib.ACTION_DIM:
-        out["relative_action"] = array_stats(np.concatenate(
-            [actions_lib.relative_chunks(s, a, chunk) for s, a in zip(states, actions)]))
+        rel = np.concatenate([actions_lib.relative_chunks(s, a, chunk).reshape(
+            len(a), chunk, -1) for s, a in zip(states, actions)])              # [N, K, A]
+        out["relative_action"] = array_stats(rel.reshape(-1, rel.shape[-1]))
+        out["relative_action_steps"] = array_stats(rel)
         out["relative_chunk"] = int(chunk)
     return out
 
@@ -113,8 +121,25 @@ def require_relative(stats: Mapping[str, Any], where: str = "the dataset") -> No
                          f"--config.model.relative_actions=False")
 
 
+def require_chunk_steps(stats: Mapping[str, Any], chunk: int,
+                        where: str = "the dataset") -> None:
+    """ValueError unless ``stats`` holds ``relative_action_steps`` for ``chunk`` offsets
+    (``config.model.chunk_step_stats=True``)."""
+    require_relative(stats, where)
+    entry = stats.get("relative_action_steps")
+    if entry is None:
+        raise ValueError(f"{where} has no 'relative_action_steps' statistics (per chunk step; "
+                         f"written by posa_jax.data.rlds.write_episodes since they exist); "
+                         f"re-generate the dataset, or train with "
+                         f"--config.model.chunk_step_stats=False")
+    if len(entry["mean"]) != chunk:
+        raise ValueError(f"{where}'s 'relative_action_steps' statistics cover chunks of "
+                         f"{len(entry['mean'])} steps, the model's chunk is {chunk}; "
+                         f"re-generate the statistics with chunk={chunk}")
+
+
 def scale(stats: Mapping[str, Any], key: str) -> np.ndarray:
-    """The divisor ``normalize`` uses for ``key``: max(std, std_floor), float32 [D]."""
+    """The divisor ``normalize`` uses for ``key``: max(std, std_floor), float32 [D] ([K, D])."""
     return _mean_scale(stats[key], stats.get("std_floor", STD_FLOOR))[1]
 
 
@@ -125,7 +150,8 @@ def _mean_scale(entry: Mapping[str, Any], std_floor: float) -> tuple[np.ndarray,
 
 
 def normalize(x, stats: Mapping[str, Any], key: str):
-    """(x - mean) / max(std, floor) for ``key`` in {'state', 'action'}; x [..., D].
+    """(x - mean) / max(std, floor) for ``key`` (e.g. 'state', 'action'); x [..., D], or
+    x [..., K, D] for the per-step ``relative_action_steps``.
 
     Plain arithmetic, so x may be a numpy or a jax array; the result has x's array type and
     float32 for float32 input.
@@ -136,13 +162,14 @@ def normalize(x, stats: Mapping[str, Any], key: str):
 
 
 def unnormalize(x, stats: Mapping[str, Any], key: str):
-    """Inverse of ``normalize``: x * max(std, floor) + mean; x [..., D]."""
+    """Inverse of ``normalize``: x * max(std, floor) + mean; x [..., D] (or [..., K, D])."""
     mean, scale = _mean_scale(stats[key], stats.get("std_floor", STD_FLOOR))
     _check_width(x, mean, key)
     return x * scale + mean
 
 
 def _check_width(x, mean: np.ndarray, key: str) -> None:
-    if x.shape[-1] != mean.shape[0]:
-        raise ValueError(f"{key} has width {x.shape[-1]} but the statistics have "
-                         f"{mean.shape[0]}; they come from a different dataset")
+    if tuple(x.shape[x.ndim - mean.ndim:]) != mean.shape:
+        raise ValueError(f"{key} has trailing shape {tuple(x.shape[x.ndim - mean.ndim:])} but "
+                         f"the statistics have {mean.shape}; they come from a different "
+                         f"dataset (or another chunk length)")

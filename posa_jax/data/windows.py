@@ -9,6 +9,8 @@ width, L = tokenizer context)::
                                        last action is repeated. With ``relative=True`` each is
                                        taken relative to the state at t (``posa_jax.actions``)
                                        and normalised with the ``relative_action`` statistics
+                                       (``chunk_steps``: ``relative_action_steps``, one mean
+                                       and scale per chunk step k)
     action_mask  bool    [K]           False on those repeated (padded) steps
     tokens       int32   [L]           the tokenized instruction
     ee_pos       float32 [3]           end-effector position at t, raw world frame
@@ -66,17 +68,23 @@ def chunk_indices(t: int, length: int, chunk: int = CHUNK) -> tuple[np.ndarray, 
 
 def prepare_episode(ep: Mapping[str, Any], stats: Mapping[str, Any],
                     tokenizer: Callable[[Sequence[str]], np.ndarray],
-                    relative: bool = False) -> dict[str, np.ndarray]:
+                    relative: bool = False, chunk_steps: bool = False) -> dict[str, np.ndarray]:
     """An episode dict (arrays [T, ...]) -> what windows are cut from (normalised once;
     ``relative``: actions and the state reference are normalised with the ``relative_action``
-    statistics so a window only subtracts, see the module doc)."""
+    statistics so a window only subtracts, see the module doc; ``chunk_steps``: they stay raw
+    and a window normalises its chunk [K, A] with the per-step ``relative_action_steps``)."""
     ee_pos = np.asarray(ep["ee_pos"], np.float32)
     tokens = np.asarray(tokenizer([ep["language_instruction"]]))
     if tokens.ndim != 2 or tokens.shape[0] != 1:
         raise ValueError(f"tokenizer must map a list of 1 text to [1, L]; got {tokens.shape}")
     state = np.asarray(ep["state"], np.float32)
     action = np.asarray(ep["action"], np.float32)
-    if relative:
+    if relative and chunk_steps:
+        entry = stats["relative_action_steps"]
+        acts = {"action": action, "reference": actions_lib.reference(state),
+                "step_mean": np.asarray(entry["mean"], np.float32),
+                "step_scale": stats_lib.scale(stats, "relative_action_steps")}
+    elif relative:
         # normalise(a[t+k] - ref(s_t)) = normalise(a[t+k]) - ref(s_t) / scale, both per episode
         stats_lib.require_relative(stats)
         acts = {"action": stats_lib.normalize(action, stats, "relative_action"),
@@ -105,6 +113,8 @@ def window_at(prep: Mapping[str, np.ndarray], t: int, chunk: int = CHUNK) -> dic
     acts = prep["action"][idx]
     if "reference" in prep:  # relative chunks (prepare_episode(relative=True))
         acts = acts - prep["reference"][t]
+    if "step_mean" in prep:  # per-step statistics (prepare_episode(chunk_steps=True))
+        acts = (acts - prep["step_mean"][:chunk]) / prep["step_scale"][:chunk]
     return {
         "images": np.stack([prep["head_image"][t], prep["wrist_image"][t]]),
         "state": prep["state"][t],
@@ -154,7 +164,8 @@ class WindowLoader:
     threads that decode episodes ahead of use (0: decode in the producer thread); the batches
     are the same either way. ``block_episodes``: see the module docstring (None: all episodes
     stay decoded in memory, a full shuffle). ``num_epochs``: None iterates forever.
-    ``relative``: action chunks relative to the state at t (``config.model.relative_actions``).
+    ``relative``: action chunks relative to the state at t (``config.model.relative_actions``);
+    ``chunk_steps``: normalised per chunk step (``config.model.chunk_step_stats``).
     ``num_shards``/``shard_index`` (multi-host: ``jax.process_count()``/``process_index()``):
     every host walks the same global order in global batches of ``batch_size * num_shards``
     and takes its own ``batch_size`` slice, so the position (and a checkpoint) is the same on
@@ -168,7 +179,8 @@ class WindowLoader:
                  shuffle: bool = True, drop_remainder: bool = True,
                  block_episodes: int | None = 16, prefetch: int = 2,
                  num_epochs: int | None = None, decode_threads: int = 0,
-                 num_shards: int = 1, shard_index: int = 0, relative: bool = False):
+                 num_shards: int = 1, shard_index: int = 0, relative: bool = False,
+                 chunk_steps: bool = False):
         if batch_size < 1 or chunk < 1:
             raise ValueError(f"batch_size ({batch_size}) and chunk ({chunk}) must be >= 1")
         if not 0 <= shard_index < num_shards:
@@ -182,7 +194,12 @@ class WindowLoader:
         stats_lib.validate_stats(stats)
         if relative:
             stats_lib.require_relative(stats)
-        self.relative = bool(relative)
+        if chunk_steps:
+            if not relative:
+                raise ValueError("chunk_steps=True normalises relative chunks; it needs "
+                                 "relative=True (config.model.relative_actions)")
+            stats_lib.require_chunk_steps(stats, int(chunk))
+        self.relative, self.chunk_steps = bool(relative), bool(chunk_steps)
         self.dataset, self.tokenizer, self.stats = dataset, tokenizer, stats
         self.batch_size, self.chunk, self.seed = int(batch_size), int(chunk), int(seed)
         self.shuffle, self.drop_remainder = bool(shuffle), bool(drop_remainder)
@@ -229,7 +246,7 @@ class WindowLoader:
         prep = self._cache.get(i)
         if prep is None:
             prep = prepare_episode(self._decoder.get(i), self.stats, self.tokenizer,
-                                   self.relative)
+                                   self.relative, self.chunk_steps)
             self._cache[i] = prep
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
