@@ -19,7 +19,10 @@ the combined map that multiplies the DINOv2 tokens (near 0: the flow transformer
 no visual features). Whether the chunk reads the cameras at all
 (``image_dependence``): the same frame's chunk with another episode's images; whether the first
 chunk of an episode beats the mean of the other episodes' first chunks (``start_chunk``: at t = 0
-only the cameras tell the episodes apart). Writes JSON (with provenance).
+only the cameras tell the episodes apart). The gripper: offline, how many steps late each
+chunk puts the close command near the demo's (``gripper_timing``); closed loop, how many
+episodes close, grasp (fingers stopped by the object) and open again after grasping, and
+whether those reopenings come with a new chunk (``gripper``). Writes JSON (with provenance).
 """
 
 from __future__ import annotations
@@ -232,6 +235,68 @@ def demo_trials(env, episodes):
     return scenes, keys, [m["object"] for m in metas]
 
 
+def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, replan: int,
+                   hold: float = 0.01) -> dict:
+    """What the gripper did in closed loop: grip (command 0/1) and opening (m) [T, B] after
+    each control step, ended int [B] (steps the episode ran). An episode *grasped* at step t
+    when the command was closed for the 5 steps up to t and the fingers stayed more than
+    ``hold`` apart for the last 3 of them (stopped by an object; an empty hand closes to
+    about 1 mm). Returns the fractions of episodes that ever commanded a close, that grasped,
+    and of the grasping ones that later commanded open again; how many of those reopenings
+    came on a replan step (t % replan == 0, the first action of a new chunk); the mean first
+    close step (of the episodes that closed)."""
+    grip, opening = np.asarray(grip) > 0.5, np.asarray(opening)
+    t_len, b = grip.shape
+    live = np.arange(t_len)[:, None] < np.asarray(ended)[None]
+    grip = grip & live
+    closed_any = grip.any(0)
+    grasped, reopened, at_replan, first = np.zeros(b, bool), np.zeros(b, bool), [], []
+    for e in range(b):
+        g, o = grip[:, e], opening[:, e]
+        if closed_any[e]:
+            first.append(int(np.argmax(g)))
+        held = [t for t in range(4, t_len) if g[t - 4:t + 1].all() and (o[t - 2:t + 1] > hold).all()]
+        if not held:
+            continue
+        grasped[e] = True
+        opens = np.flatnonzero(~g[held[0]:] & live[held[0]:, e]) + held[0]
+        if len(opens):
+            reopened[e] = True
+            at_replan.append(bool(opens[0] % replan == 0))
+    return dict(closed_episodes=float(closed_any.mean()), grasped_episodes=float(grasped.mean()),
+                reopened_after_grasp=float(reopened[grasped].mean()) if grasped.any() else None,
+                reopen_on_replan_step=float(np.mean(at_replan)) if at_replan else None,
+                mean_first_close_step=float(np.mean(first)) if first else None)
+
+
+def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16)) -> dict:
+    """Offline, at frames ``offsets`` steps from each demo's first close command c: the
+    sampled chunk's first closed step minus the demo's (steps; positive: the policy closes
+    later; a chunk with no close counts as 30), and after c whether the chunk starts closed.
+    A receding-horizon policy that executes ``replan`` steps of each chunk never closes while
+    every new chunk puts the close at or past ``replan``."""
+    late, starts_closed = {o: [] for o in offsets if o <= 0}, {o: [] for o in offsets if o > 0}
+    for e, ep in enumerate(episodes):
+        g = np.asarray(ep["action"])[:, -1] > 0.5
+        if not g.any():
+            continue
+        c = int(np.argmax(g))
+        for o in offsets:
+            t = c + o
+            if not 0 <= t < len(g):
+                continue
+            acts, _ = fn(frame_obs(ep, t), tok([ep["language_instruction"]]),
+                         jax.random.PRNGKey(1000 * e + t))
+            pg = np.asarray(acts)[0, :, -1] > 0.5
+            if o <= 0:
+                late[o].append((int(np.argmax(pg)) if pg.any() else len(pg)) - (c - t))
+            else:
+                starts_closed[o].append(bool(pg[0]))
+    return dict(close_step_late_by={str(o): float(np.mean(v)) for o, v in late.items() if v},
+                starts_closed_after_close={str(o): float(np.mean(v))
+                                           for o, v in starts_closed.items() if v})
+
+
 def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
     """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
     ``demo_trials``. With ``demos`` (the episodes of ``demo_trials``) also how far the
@@ -251,6 +316,10 @@ def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
                mean_path_length_m=float(np.mean(m["path_length"])),
                mean_reversals=float(np.mean(m["reversals"])),
                closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
+    done = np.asarray(traj["done"])
+    ended = np.where(done.any(0), done.argmax(0) + 1, done.shape[0])
+    out["gripper"] = gripper_events(traj["grip"], traj["opening"], ended,
+                                    int(getattr(pol, "k", 1)))
     if demos is not None:
         seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
         demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)
@@ -304,6 +373,8 @@ def main(argv=None):
     print(json.dumps(out["anchors"]), flush=True)
     out["image_dependence"] = image_dependence(fn, tok, eps)
     print(json.dumps(out["image_dependence"]), flush=True)
+    out["gripper_timing"] = gripper_timing(fn, tok, eps)
+    print(json.dumps(out["gripper_timing"]), flush=True)
     resampled = expert_first_chunks(env, eps, a.expert_draws) if a.expert_draws > 0 and \
         len(eps) > 1 else None
     out["start_chunk"] = start_chunk(fn, tok, eps, resampled)

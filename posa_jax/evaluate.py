@@ -105,8 +105,9 @@ def build_learned(config, folder: str, env: GraspEnv, replan_every: int):
 # ----------------------------------------------------------------------------- rollout
 def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False):
     """fn(params, env_keys [B], scenes [B], tokens [B, L], rng) -> traj dict of [T, B, ...]:
-    ee [3], dist (to the grasp point), success, done, failed; with ``record_obs`` also the
-    images the policy saw and its info (anchor maps)."""
+    ee [3], dist (to the grasp point), grip (the gripper command executed), opening (finger
+    opening after the step, m), success, done, failed; with ``record_obs`` also the images the
+    policy saw and its info (anchor maps)."""
     expert = Expert(env)
 
     def rollout(params, env_keys, scenes, tokens, rng):
@@ -115,10 +116,11 @@ def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False
             key, k = jax.random.split(key)
             ps, act, info = policy.act(params, ps, st, t, k)
             nst = jax.vmap(env.step)(st, act)
-            ee = jax.vmap(lambda s: env.proprio(s.data)[1])(nst)
+            prop, ee, _ = jax.vmap(lambda s: env.proprio(s.data))(nst)
             gp, _ = jax.vmap(expert.grasp_pose)(nst)
-            rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), success=nst.success,
-                       done=nst.done, failed=nst.failed)
+            rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), grip=act[:, -1],
+                       opening=prop[:, 7], success=nst.success, done=nst.done,
+                       failed=nst.failed)
             if record_obs:
                 rec.update(images=policies.observe_batch(env, st)["images"], **info)
             return (nst, ps, key), rec

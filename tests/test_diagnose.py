@@ -96,6 +96,28 @@ def test_start_chunk_against_the_mean_of_the_other_episodes():
     assert np.isclose(mod.start_chunk(blind, tok, eps, resampled)["scene_use"], 0.8)
 
 
+def test_gripper_events_closed_form():
+    """Episode 0 closes at step 2 on an object (fingers stop at 6 cm) and opens at step 10, a
+    replan step of replan=5; episode 1 closes on nothing (fingers reach 0); episode 2 never
+    closes; episode 3 grasps and holds until it ends, then is frozen open (not counted)."""
+    mod = load_module()
+    t_len = 14
+    grip = np.zeros((t_len, 4))
+    opening = np.full((t_len, 4), 0.09)
+    grip[2:10, 0] = 1
+    opening[3:10, 0] = 0.06
+    grip[4:, 1] = 1
+    opening[5:, 1] = 0.0005
+    grip[1:9, 3] = 1
+    opening[2:9, 3] = 0.03
+    out = mod.gripper_events(grip, opening, np.array([t_len, t_len, t_len, 9]), replan=5)
+    assert out["closed_episodes"] == 0.75 and out["grasped_episodes"] == 0.5
+    assert out["reopened_after_grasp"] == 0.5 and out["reopen_on_replan_step"] == 1.0
+    assert np.isclose(out["mean_first_close_step"], (2 + 4 + 1) / 3)
+    none = mod.gripper_events(np.zeros((5, 2)), np.full((5, 2), 0.09), np.array([5, 5]), 10)
+    assert none["grasped_episodes"] == 0 and none["reopened_after_grasp"] is None
+
+
 @pytest.mark.slow
 def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_path):
     mod = load_module()
@@ -115,6 +137,8 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert loop["median_ee_travel_per_step_m"] >= 0 and loop["mean_path_length_m"] >= 0
     assert loop["closest_to_grasp_point_m"] > 0 and set(loop["ee_from_demo_m"]) == {
         "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
+    assert 0 <= loop["gripper"]["closed_episodes"] <= 1
+    assert set(res["gripper_timing"]) == {"close_step_late_by", "starts_closed_after_close"}
     # synthetic demo images are not renders of their scene: the check says so
     assert loop["first_frame_error"] > 10
     assert "closed_loop" not in res and "expert_closed_loop" not in res  # --scenes 0
