@@ -255,7 +255,8 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
         g, o = grip[:, e], opening[:, e]
         if closed_any[e]:
             first.append(int(np.argmax(g)))
-        held = [t for t in range(4, t_len) if g[t - 4:t + 1].all() and (o[t - 2:t + 1] > hold).all()]
+        held = [t for t in range(4, t_len)
+                if g[t - 4:t + 1].all() and (o[t - 2:t + 1] > hold).all()]
         if not held:
             continue
         grasped[e] = True
