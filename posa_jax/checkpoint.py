@@ -45,35 +45,66 @@ def config_to_dict(config: ml_collections.ConfigDict) -> dict:
     return json.loads(config.to_json_best_effort())
 
 
-def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
-    """ValueError listing the model keys that differ between a saved config and ``config``."""
-    now = config_to_dict(config)
+def config_diffs(saved: dict, now: dict, prefix: str = "") -> list[str]:
+    """'key: checkpoint X vs config Y' for every leaf that differs between two config dicts. A
+    key missing from the saved config (made before the key existed) that the new config
+    leaves at the schema default (``posa_jax.config.base_config``) is not a difference: the
+    old code behaved as that default."""
+    from posa_jax.config import base_config
+    defaults = config_to_dict(base_config())
     diffs = []
+
+    def default_at(path):
+        node = defaults
+        for part in path.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return _MISSING
+            node = node[part]
+        return node
 
     def walk(a, b, prefix):
         for k in sorted(set(a) | set(b)):
-            x, y = a.get(k, "<missing>"), b.get(k, "<missing>")
+            x, y = a.get(k, _MISSING), b.get(k, _MISSING)
             if isinstance(x, dict) and isinstance(y, dict):
                 walk(x, y, f"{prefix}{k}.")
-            elif x != y:
+            elif x != y and not (x == _MISSING and y == default_at(f"{prefix}{k}")):
                 diffs.append(f"{prefix}{k}: checkpoint {x!r} vs config {y!r}")
 
-    for section in ARCH_SECTIONS:
-        walk(saved.get(section, {}), now.get(section, {}), f"{section}.")
+    walk(saved, now, prefix)
+    return diffs
+
+
+_MISSING = "<missing>"
+
+
+def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
+    """ValueError listing the model keys that differ between a saved config and ``config``."""
+    now = config_to_dict(config)
+    diffs = [d for section in ARCH_SECTIONS
+             for d in config_diffs(saved.get(section, {}), now.get(section, {}), f"{section}.")]
     if diffs:
         raise ValueError(f"the checkpoint in {where} was made with an incompatible config:\n  "
                          + "\n  ".join(diffs) + "\nuse the config it was trained with, or a new "
                          "--workdir")
 
 
-def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> None:
-    """Create the workdir; on an existing one, check its config; write config and stats."""
+def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> list[str]:
+    """Create the workdir; on an existing one, check its config (model keys must match) and
+    return the other keys that changed (loss, optim, train, data...; a resumed run goes on
+    with the new values, so the trainer prints them); write config and stats."""
     os.makedirs(workdir, exist_ok=True)
     cfg_path = os.path.join(workdir, "config.json")
+    changed = []
     if os.path.exists(cfg_path):
-        check_same_architecture(read_json(cfg_path), config, workdir)
+        saved = read_json(cfg_path)
+        check_same_architecture(saved, config, workdir)
+        now = config_to_dict(config)
+        changed = [d for section in sorted(set(saved) | set(now)) if section not in ARCH_SECTIONS
+                   for d in config_diffs({section: saved.get(section, {})},
+                                         {section: now.get(section, {})})]
     write_json(cfg_path, config_to_dict(config))
     write_json(os.path.join(workdir, "norm_stats.json"), stats)
+    return changed
 
 
 class RunCheckpoints:

@@ -149,7 +149,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
         _, val_loader = open_data(config, tokenizer, "val", False, per_host)
     except ValueError as err:  # no val split, or too few windows for one batch
         print(f"[train] no validation: {err}", file=sys.stderr)
-    ckpt_lib.prepare_workdir(workdir, config, stats)
+    changed = ckpt_lib.prepare_workdir(workdir, config, stats)
 
     model, params = build_model_and_params(config, tokenizer)
     tx = make_optimizer(config.optim, params)
@@ -167,6 +167,9 @@ def train(config, workdir: str, progress: bool = True) -> dict:
         state, data_pos, meta = ckpts.restore(start, state)
         loader.load_state_dict(data_pos)
         print(f"[train] resumed {workdir} at step {start}", file=sys.stderr)
+        if changed:
+            print("[train] settings changed since the last run of this workdir (training "
+                  "goes on with the new ones):\n  " + "\n  ".join(changed), file=sys.stderr)
     total = config.train.num_steps
     scalars = Scalars(workdir, config)
     it = iter(loader)

@@ -1,6 +1,7 @@
 """`python -m posa_jax.train` on a small synthetic RLDS dataset: resume after SIGKILL is
 bit-identical, half-written checkpoints are skipped, NaN stops cleanly, bad input is named."""
 
+import json
 import os
 import pathlib
 import signal
@@ -119,6 +120,22 @@ def test_bad_inputs(tmp_path, data_dir):
     with pytest.raises(ValueError, match="model.flow.depth: checkpoint 2 vs config 3"):
         train(cfg, str(tmp_path / "w2"), progress=False)
     assert (tmp_path / "w2" / "config.json").read_text() == before
+    # a workdir made before a model key existed resumes when the key is at its default; other
+    # sections may change and are listed
+    saved = json.loads((tmp_path / "w2" / "config.json").read_text())
+    del saved["model"]["chunk_step_stats"]
+    (tmp_path / "w2" / "config.json").write_text(json.dumps(saved))
+    cfg = load_config("tiny")
+    cfg.data.dir = data_dir
+    cfg.loss.flow_time_mirror = not cfg.loss.flow_time_mirror
+    changed = ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
+    assert changed == [f"loss.flow_time_mirror: checkpoint {not cfg.loss.flow_time_mirror!r} "
+                       f"vs config {cfg.loss.flow_time_mirror!r}"]
+    (tmp_path / "w2" / "config.json").write_text(json.dumps(saved))    # the key missing again
+    cfg.model.chunk_step_stats, cfg.model.relative_actions = True, True
+    with pytest.raises(ValueError, match="model.chunk_step_stats: checkpoint '<missing>' vs "
+                                         "config True"):
+        ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     out = run(cli(tmp_path / "w3", data_dir, "--config.train.batchsize=4"))
     assert out.returncode != 0 and "batchsize" in out.stderr
 
