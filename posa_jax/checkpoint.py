@@ -45,6 +45,9 @@ def config_to_dict(config: ml_collections.ConfigDict) -> dict:
     return json.loads(config.to_json_best_effort())
 
 
+_MISSING = "<missing>"
+
+
 def config_diffs(saved: dict, now: dict, prefix: str = "") -> list[str]:
     """'key: checkpoint X vs config Y' for every leaf that differs between two config dicts. A
     key missing from the saved config (made before the key existed) that the new config
@@ -74,9 +77,6 @@ def config_diffs(saved: dict, now: dict, prefix: str = "") -> list[str]:
     return diffs
 
 
-_MISSING = "<missing>"
-
-
 def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
     """ValueError listing the model keys that differ between a saved config and ``config``."""
     now = config_to_dict(config)
@@ -94,15 +94,13 @@ def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict
     with the new values, so the trainer prints them); write config and stats."""
     os.makedirs(workdir, exist_ok=True)
     cfg_path = os.path.join(workdir, "config.json")
-    changed = []
+    now, changed = config_to_dict(config), []
     if os.path.exists(cfg_path):
         saved = read_json(cfg_path)
         check_same_architecture(saved, config, workdir)
-        now = config_to_dict(config)
-        changed = [d for section in sorted(set(saved) | set(now)) if section not in ARCH_SECTIONS
-                   for d in config_diffs({section: saved.get(section, {})},
-                                         {section: now.get(section, {})})]
-    write_json(cfg_path, config_to_dict(config))
+        rest = lambda d: {k: v for k, v in d.items() if k not in ARCH_SECTIONS}  # noqa: E731
+        changed = config_diffs(rest(saved), rest(now))
+    write_json(cfg_path, now)
     write_json(os.path.join(workdir, "norm_stats.json"), stats)
     return changed
 
