@@ -317,9 +317,7 @@ def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
                mean_path_length_m=float(np.mean(m["path_length"])),
                mean_reversals=float(np.mean(m["reversals"])),
                closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
-    done = np.asarray(traj["done"])
-    ended = np.where(done.any(0), done.argmax(0) + 1, done.shape[0])
-    out["gripper"] = gripper_events(traj["grip"], traj["opening"], ended,
+    out["gripper"] = gripper_events(traj["grip"], traj["opening"], m["steps_run"],
                                     int(getattr(pol, "k", 1)))
     if demos is not None:
         seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0

@@ -156,7 +156,8 @@ def episode_metrics(traj: dict) -> dict[str, np.ndarray]:
             s = s[s != 0]
             rev[b] += np.count_nonzero(s[1:] != s[:-1])
     return dict(success=ok, steps_to_success=first, path_length=path, reversals=rev,
-                failed=np.asarray(traj["failed"])[-1], dist=np.asarray(traj["dist"]))
+                failed=np.asarray(traj["failed"])[-1], dist=np.asarray(traj["dist"]),
+                steps_run=ended)
 
 
 def summarize(m: dict, infer_ms: float, seconds: float) -> dict:
