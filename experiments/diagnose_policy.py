@@ -23,6 +23,10 @@ only the cameras tell the episodes apart). The gripper: offline, how many steps 
 chunk puts the close command near the demo's (``gripper_timing``); closed loop, how many
 episodes close, grasp (fingers stopped by the object) and open again after grasping, and
 whether those reopenings come with a new chunk (``gripper``). Writes JSON (with provenance).
+The closed-loop functions live in ``closed_loop_checks.py``; ``--prefix-steps`` /
+``--prefix-schedule`` set the policy's chunk inpainting (``policies.LearnedPolicy``) and
+``--draws`` rolls each scene out with several flow-noise draws; ``--closed-loop-only`` skips
+the checks on demo frames (to compare such settings on one checkpoint).
 """
 
 from __future__ import annotations
@@ -42,13 +46,17 @@ import numpy as np  # noqa: E402
 from posa_jax import actions as actions_lib  # noqa: E402
 from posa_jax import anchors as anchors_lib  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
-from posa_jax.data import generate, windows  # noqa: E402
+from posa_jax import policies  # noqa: E402
+from posa_jax.data import windows  # noqa: E402
 from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.sim import expert as expert_lib, objects, scene as scene_lib  # noqa: E402
+from posa_jax.sim import expert as expert_lib  # noqa: E402
 from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from closed_loop_checks import closed_loop, demo_trials, gripper_events  # noqa: E402,F401
 
 JOINTS = slice(9, 16)  # joint targets in the 17-D action
 
@@ -58,7 +66,6 @@ def chunk_fn(pol, params):
     return jax.jit(lambda o, t, r: pol.chunk(params, o, t, r))
 
 
-_demo_scenes = jax.jit(generate.demo_scenes, static_argnums=0)  # compiled, as the generator runs it
 
 
 def frame_obs(ep, t: int, state_of=None) -> dict:
@@ -219,57 +226,6 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
     return out
 
 
-def demo_trials(env, episodes):
-    """The scenes the demos ``episodes`` were recorded in, rebuilt from their metadata (object,
-    seed, grid cell, condition) by the generator's own ``demo_scenes``: (scenes, env keys,
-    object names). The first observation of a rollout from them is the demo's first frame."""
-    metas = [ep["episode_metadata"] for ep in episodes]
-    parts = [_demo_scenes(  # one demo at a time: one compile per condition
-        scene_lib.make_prior(m["condition"], num_slots=int(env.cfg.num_slots),
-                             disk_radius=float(env.cfg.disk_radius)),
-        jnp.asarray([m["seed"]], jnp.int32),
-        jnp.asarray([objects.index_of(m["object"])], jnp.int32),
-        jnp.asarray([m["grid_cell"]], jnp.int32)) for m in metas]
-    scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs), *[p[k] for p in parts])
-                    for k in (0, 1))
-    return scenes, keys, [m["object"] for m in metas]
-
-
-def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, replan: int,
-                   hold: float = 0.01) -> dict:
-    """What the gripper did in closed loop: grip (command 0/1) and opening (m) [T, B] after
-    each control step, ended int [B] (steps the episode ran). An episode *grasped* at step t
-    when the command was closed for the 5 steps up to t and the fingers stayed more than
-    ``hold`` apart for the last 3 of them (stopped by an object; an empty hand closes to
-    about 1 mm). Returns the fractions of episodes that ever commanded a close, that grasped,
-    and of the grasping ones that later commanded open again; how many of those reopenings
-    came on a replan step (t % replan == 0, the first action of a new chunk); the mean first
-    close step (of the episodes that closed)."""
-    grip, opening = np.asarray(grip) > 0.5, np.asarray(opening)
-    t_len, b = grip.shape
-    live = np.arange(t_len)[:, None] < np.asarray(ended)[None]
-    grip = grip & live
-    closed_any = grip.any(0)
-    grasped, reopened, at_replan, first = np.zeros(b, bool), np.zeros(b, bool), [], []
-    for e in range(b):
-        g, o = grip[:, e], opening[:, e]
-        if closed_any[e]:
-            first.append(int(np.argmax(g)))
-        held = [t for t in range(4, t_len)
-                if g[t - 4:t + 1].all() and (o[t - 2:t + 1] > hold).all()]
-        if not held:
-            continue
-        grasped[e] = True
-        opens = np.flatnonzero(~g[held[0]:] & live[held[0]:, e]) + held[0]
-        if len(opens):
-            reopened[e] = True
-            at_replan.append(bool(opens[0] % replan == 0))
-    return dict(closed_episodes=float(closed_any.mean()), grasped_episodes=float(grasped.mean()),
-                reopened_after_grasp=float(reopened[grasped].mean()) if grasped.any() else None,
-                reopen_on_replan_step=float(np.mean(at_replan)) if at_replan else None,
-                mean_first_close_step=float(np.mean(first)) if first else None)
-
-
 def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16)) -> dict:
     """Offline, at frames ``offsets`` steps from each demo's first close command c: the
     sampled chunk's first closed step minus the demo's (steps; positive: the policy closes
@@ -298,34 +254,20 @@ def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16)) -> dic
                                            for o, v in starts_closed.items() if v})
 
 
-def closed_loop(env, pol, params, tok, trials, demos=None) -> dict:
-    """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
-    ``demo_trials``. With ``demos`` (the episodes of ``demo_trials``) also how far the
-    end effector is from the demo's at control steps 5, 10, 30 and 60 (m, mean), and
-    ``first_frame_error``: the largest |pixel difference| (0-255) between the first head-camera
-    image the policy saw and the demo's (0, or a level of float rounding at another batch size,
-    when the scenes were rebuilt right; another seed: ~200)."""
-    sc, keys, names = trials[:3]
-    tokens = jnp.asarray(tok([objects.instruction(n) for n in names]))
-    rollout = E.make_rollout(env, pol, int(env.cfg.episode_length), record_obs=demos is not None)
-    traj = jax.device_get(jax.jit(rollout)(params, keys, sc, tokens, jax.random.PRNGKey(0)))
-    m = E.episode_metrics(traj)
-    ee = np.asarray(traj["ee"])                      # [T, B, 3], after each step
-    step = np.linalg.norm(np.diff(ee, axis=0), axis=-1)
-    out = dict(episodes=len(names), success_rate=float(m["success"].mean()),
-               median_ee_travel_per_step_m=float(np.median(step)),
-               mean_path_length_m=float(np.mean(m["path_length"])),
-               mean_reversals=float(np.mean(m["reversals"])),
-               closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
-    out["gripper"] = gripper_events(traj["grip"], traj["opening"], m["steps_run"],
-                                    int(getattr(pol, "k", 1)))
-    if demos is not None:
-        seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
-        demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)
-        out["first_frame_error"] = float(np.abs(seen - demo).max())
-        out["ee_from_demo_m"] = {str(t): float(np.mean([
-            np.linalg.norm(ee[t - 1, b] - ep["ee_pos"][min(t, len(ep["ee_pos"]) - 1)])
-            for b, ep in enumerate(demos)])) for t in (5, 10, 30, 60)}
+def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int) -> dict:
+    """The checks on demo frames (module docstring), printed as they finish."""
+    out = {}
+    for name, run in (
+            ("offline", lambda: offline(fn, tok, eps, samples)),
+            ("anchors", lambda: anchor_quality(pol, fn, tok, eps, cfg.model.refine)),
+            ("image_dependence", lambda: image_dependence(fn, tok, eps)),
+            ("gripper_timing", lambda: gripper_timing(fn, tok, eps))):
+        out[name] = run()
+        print(json.dumps(out[name]), flush=True)
+    resampled = expert_first_chunks(env, eps, expert_draws) if expert_draws > 0 and \
+        len(eps) > 1 else None
+    out["start_chunk"] = start_chunk(fn, tok, eps, resampled)
+    print(json.dumps(out["start_chunk"]), flush=True)
     return out
 
 
@@ -345,9 +287,19 @@ def main(argv=None):
                          "scenes it was trained on)")
     ap.add_argument("--replan-every", type=int, default=0,
                     help="control steps between chunks in closed loop (0: the config's)")
+    ap.add_argument("--prefix-steps", type=int, default=None,
+                    help="closed loop: actions of the previous chunk inpainted into the next "
+                         "(default: the config's eval.prefix_steps)")
+    ap.add_argument("--prefix-schedule", default=None, choices=policies.PREFIX_SCHEDULES,
+                    help="their weights (default: the config's eval.prefix_schedule)")
+    ap.add_argument("--draws", type=int, default=1,
+                    help="closed-loop episodes per scene, each with its own flow noise")
     ap.add_argument("--expert-draws", type=int, default=0,
                     help="start_chunk's floor: the expert's first chunks in the demos' scenes "
                          "with this many other expert keys (0: none)")
+    ap.add_argument("--closed-loop-only", action="store_true",
+                    help="skip the offline checks on demo frames (e.g. to compare closed-loop "
+                         "settings of one checkpoint)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     cfg, folder = E.load_checkpoint(a.checkpoint)
@@ -358,7 +310,10 @@ def main(argv=None):
         sc.image_size = int(cfg.model.image_size)
     env = GraspEnv(sc)
     replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
-    pol, params, tok = E.build_learned(cfg, folder, env, replan)
+    steps, schedule = E.prefix_of(cfg)
+    prefix = (steps if a.prefix_steps is None else a.prefix_steps,
+              a.prefix_schedule or schedule)
+    pol, params, tok = E.build_learned(cfg, folder, env, replan, prefix)
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
     targets = tuple(cfg.get("eval", {}).get("objects", ())) or None
@@ -366,24 +321,15 @@ def main(argv=None):
     out = dict(provenance(), checkpoint=os.path.basename(os.path.normpath(a.checkpoint)),
                relative_actions=bool(cfg.model.get("relative_actions", False)),
                train_steps=int(cfg.train.num_steps), split=a.split, replan_every=replan,
-               offline=offline(fn, tok, eps, a.samples))
-    print(json.dumps(out["offline"]), flush=True)
-    out["anchors"] = anchor_quality(pol, fn, tok, eps, cfg.model.refine)
-    print(json.dumps(out["anchors"]), flush=True)
-    out["image_dependence"] = image_dependence(fn, tok, eps)
-    print(json.dumps(out["image_dependence"]), flush=True)
-    out["gripper_timing"] = gripper_timing(fn, tok, eps)
-    print(json.dumps(out["gripper_timing"]), flush=True)
-    resampled = expert_first_chunks(env, eps, a.expert_draws) if a.expert_draws > 0 and \
-        len(eps) > 1 else None
-    out["start_chunk"] = start_chunk(fn, tok, eps, resampled)
-    print(json.dumps(out["start_chunk"]), flush=True)
+               prefix_steps=pol.prefix, prefix_schedule=pol.schedule, draws=a.draws)
+    if not a.closed_loop_only:
+        out.update(offline_checks(env, fn, pol, cfg, tok, eps, a.samples, a.expert_draws))
     if a.scenes > 0:
         trials = E.make_trials(env, "basic", a.scenes, targets)
-        out["closed_loop"] = closed_loop(env, pol, params, tok, trials)
+        out["closed_loop"] = closed_loop(env, pol, params, tok, trials, draws=a.draws)
     if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?
         out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok,
-                                                     demo_trials(env, eps), eps)
+                                                     demo_trials(env, eps), eps, a.draws)
     if a.scenes > 0 and not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]
         out["expert_closed_loop"] = closed_loop(env, expert, None, tok, trials)

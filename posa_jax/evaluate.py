@@ -44,7 +44,8 @@ REVERSAL_DEADBAND = 0.002  # m per control step
 def eval_defaults() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         conditions=",".join(scene_lib.CONDITIONS), trials=100, replan_every=10, videos=2,
-        output="", max_batch=1024, objects=()))  # objects: targets; () = the condition's
+        output="", max_batch=1024, objects=(),  # objects: targets; () = the condition's
+        prefix_steps=-1, prefix_schedule="exp"))  # previous chunk inpainted (LearnedPolicy)
 
 
 def parse_conditions(text: str) -> list[str]:
@@ -94,12 +95,23 @@ def check_env_compatible(config, env: GraspEnv, path: str) -> None:
                          + "\nevaluate with the sim config it was trained for (--config)")
 
 
-def build_learned(config, folder: str, env: GraspEnv, replan_every: int):
+def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
+                  prefix: tuple[int, str] = (-1, "exp")):
     tokenizer = make_tokenizer(config)
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
     like = jax.eval_shape(lambda r: policy_lib.init_params(model, r), jax.random.key(0))
     _, params, stats = ckpt_lib.load_export(folder, like)
-    return policies.LearnedPolicy(env, model, stats, replan_every), params, tokenizer
+    pol = policies.LearnedPolicy(env, model, stats, replan_every, prefix_steps=prefix[0],
+                                 prefix_schedule=prefix[1])
+    return pol, params, tokenizer
+
+
+def prefix_of(config) -> tuple[int, str]:
+    """(``config.eval.prefix_steps``, ``prefix_schedule``), the defaults of ``eval_defaults``
+    for configs saved before the keys existed (-1: the whole overlap, ``LearnedPolicy``)."""
+    ev, d = config.get("eval", {}), eval_defaults()
+    return (int(ev.get("prefix_steps", d.prefix_steps)),
+            str(ev.get("prefix_schedule", d.prefix_schedule)))
 
 
 # ----------------------------------------------------------------------------- rollout
@@ -255,16 +267,18 @@ def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) ->
     return float(np.median(times))
 
 
-def resolve_policy(spec: str, env: GraspEnv, replan_every: int):
-    """(label, policy, params, tokenizer, arch_key) for a checkpoint path or expert/random."""
+def resolve_policy(spec: str, env: GraspEnv, replan_every: int,
+                   prefix: tuple[int, str] = (-1, "exp")):
+    """(label, policy, params, tokenizer, arch_key) for a checkpoint path or expert/random;
+    ``prefix``: ``LearnedPolicy``'s inpainted prefix (steps, schedule)."""
     if spec in ("expert", "random"):
         pol = policies.ExpertPolicy(env) if spec == "expert" else policies.RandomPolicy(env)
         return spec, pol, None, ByteTokenizer(), spec
     config, folder = load_checkpoint(spec)
     check_env_compatible(config, env, spec)
-    pol, params, tok = build_learned(config, folder, env, replan_every)
+    pol, params, tok = build_learned(config, folder, env, replan_every, prefix)
     arch = json.dumps(ckpt_lib.config_to_dict(config)["model"], sort_keys=True) + \
-        json.dumps(config.loss.to_dict(), sort_keys=True, default=str)
+        json.dumps(config.loss.to_dict(), sort_keys=True, default=str) + f"prefix={prefix}"
     label = os.path.basename(os.path.normpath(spec.replace("/export", ""))) or spec
     return label, pol, params, tok, arch
 
@@ -273,11 +287,14 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
              output: str, videos: int = 0) -> dict:
     env = GraspEnv(config.sim)
     ev = config.eval
-    resolved = [resolve_policy(c, env, int(ev.replan_every)) for c in checkpoints]  # no compile
+    prefix = prefix_of(config)
+    resolved = [resolve_policy(c, env, int(ev.replan_every), prefix)  # no compile
+                for c in checkpoints]
     evaluator = Evaluator(env, int(config.sim.episode_length), int(ev.max_batch))
     os.makedirs(output, exist_ok=True)
     results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
                              replan_every=int(ev.replan_every),
+                             prefix_steps=prefix[0], prefix_schedule=prefix[1],
                              episode_length=int(config.sim.episode_length),
                              **provenance(),
                              seeds=f"EVAL_SEEDS block per condition from "

@@ -13,6 +13,15 @@ rollout serves every checkpoint of the same architecture.
   systems. The anchor maps of the last replan are kept in the state (for videos).
   Chunks come back in absolute units (relative chunks, ``config.model.relative_actions``, are
   added to the observed state) with the gripper command thresholded at 0.5.
+  ``prefix_steps`` = p > 0: each new chunk is sampled with its first p actions pulled onto
+  the previous chunk's not yet executed ones (inpainting, ``flow.euler_sample``), re-expressed
+  relative to the new observation, with the weights of ``prefix_weights``: the policy keeps
+  to what it had planned for the next steps (a grasp already begun stays closed) and the
+  network fills in the rest to agree with it, as real-time chunking does for flow policies;
+  p <= chunk - replan_every (-1, the evaluation default: all of those). ``exp`` weights fall
+  from 1 to 0 over the p steps (that method's schedule); ``hard`` pins all p, which leaves a
+  jump where the pinned part ends (jerkier rollouts on the CPU policies,
+  ``experiments/results/inpaint_cpu.json``).
 - ``ExpertPolicy``: the scripted expert through the same path (a harness check).
 - ``RandomPolicy``: uniform joint targets and gripper commands (must score 0).
 """
@@ -53,12 +62,50 @@ def decode_chunk(acts, state, stats: dict, relative: bool, chunk_steps: bool = F
     return jnp.concatenate([raw[..., :-1], grip], axis=-1)
 
 
+def encode_chunk(raw, state, stats: dict, relative: bool, chunk_steps: bool = False):
+    """Inverse of ``decode_chunk``: raw actions [..., T, A] -> the network's normalised chunk
+    relative to (when ``relative``) the raw observed state [..., 17]."""
+    if relative:
+        key = "relative_action_steps" if chunk_steps else "relative_action"
+        return stats_lib.normalize(actions_lib.to_relative(raw, state), stats, key)
+    return stats_lib.normalize(raw, stats, "action")
+
+
+PREFIX_SCHEDULES = ("exp", "linear", "hard")
+
+
+def prefix_weights(schedule: str, steps: int, chunk: int) -> np.ndarray:
+    """Inpainting weights [chunk] for the first ``steps`` actions of a new chunk: ``hard`` 1;
+    ``linear`` 1 - i / steps; ``exp`` c (e^c - 1) / (e - 1) with c = (steps - i) / (steps + 1)
+    (real-time chunking's schedule with no inference delay); 0 from ``steps`` on."""
+    if schedule not in PREFIX_SCHEDULES:
+        raise ValueError(f"unknown prefix schedule {schedule!r}; valid: "
+                         f"{', '.join(PREFIX_SCHEDULES)}")
+    i = np.arange(chunk, dtype=np.float64)
+    if schedule == "hard":
+        w = np.ones(chunk)
+    elif schedule == "linear":
+        w = 1.0 - i / max(steps, 1)
+    else:
+        c = (steps - i) / (steps + 1.0)
+        w = c * np.expm1(c) / np.expm1(1.0)
+    return np.where(i < steps, w, 0.0).astype(np.float32)
+
+
 class LearnedPolicy:
     def __init__(self, env, model: policy_lib.PosAPolicy, stats: dict, replan_every: int = 10,
-                 flow_steps: int | None = None):
+                 flow_steps: int | None = None, prefix_steps: int = 0,
+                 prefix_schedule: str = "exp"):
         chunk = model.config.model.chunk
         if not 1 <= replan_every <= chunk:
             raise ValueError(f"replan_every={replan_every} must be in [1, chunk={chunk}]")
+        if prefix_steps == -1:
+            prefix_steps = chunk - replan_every
+        if not 0 <= prefix_steps <= chunk - replan_every:
+            raise ValueError(f"prefix_steps={prefix_steps} must be in [0, chunk - replan_every"
+                             f" = {chunk - replan_every}] (or -1 for all of them): only that "
+                             "many actions of the previous chunk are left when the next one "
+                             "is sampled")
         self.relative = bool(model.config.model.get("relative_actions", False))
         self.chunk_steps = bool(model.config.model.get("chunk_step_stats", False))
         if self.relative:
@@ -67,14 +114,21 @@ class LearnedPolicy:
             stats_lib.require_chunk_steps(stats, chunk, "the checkpoint's statistics")
         self.env, self.model, self.stats = env, model, stats
         self.k, self.flow_steps = int(replan_every), flow_steps
+        self.prefix, self.schedule = int(prefix_steps), prefix_schedule
+        self.weights = jnp.asarray(prefix_weights(prefix_schedule, self.prefix, chunk))
         self.name = "posa"
 
-    def chunk(self, params, obs: dict, tokens, rng):
-        """obs from ``observe_batch`` -> (raw actions [B, T, A], anchor maps [B, Q, C, N])."""
+    def chunk(self, params, obs: dict, tokens, rng, known=None, weights=None):
+        """obs from ``observe_batch`` -> (raw actions [B, T, A], anchor maps [B, Q, C, N]).
+        ``known`` raw actions [B, T, A] with ``weights`` [B, T, 1]: inpainted (class doc)."""
         state = stats_lib.normalize(obs["state"], self.stats, "state")
         inputs = dict(images=obs["images"], tokens=tokens, state=state)
+        if known is not None:
+            known = encode_chunk(known, obs["state"], self.stats, self.relative,
+                                 self.chunk_steps)
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,
-                                              return_encoding=True)
+                                              return_encoding=True, known=known,
+                                              weights=weights)
         maps = jax.nn.sigmoid(enc["anchor_logits"])
         return decode_chunk(acts, obs["state"], self.stats, self.relative,
                             self.chunk_steps), maps
@@ -87,10 +141,20 @@ class LearnedPolicy:
         return dict(tokens=tokens, chunk=jnp.zeros((b, m.chunk, m.action_dim), jnp.float32),
                     maps=jnp.zeros((b, q, m.num_cameras, gh * gh), jnp.float32))
 
+    def committed(self, chunk, t):
+        """The previous chunk's actions from step t on, as a full-length known chunk
+        (padded with its last action) and weights [B, T, 1]: ``prefix_weights`` after the
+        first chunk (t > 0), else 0."""
+        b, h, _ = chunk.shape
+        idx = jnp.minimum(jnp.arange(h) + self.k, h - 1)
+        w = self.weights * (t > 0)
+        return chunk[:, idx], jnp.broadcast_to(w[None, :, None], (b, h, 1))
+
     def act(self, params, pstate, env_states, t, rng):
         def replan(_):
+            known, weights = self.committed(pstate["chunk"], t) if self.prefix else (None, None)
             acts, maps = self.chunk(params, observe_batch(self.env, env_states),
-                                    pstate["tokens"], rng)
+                                    pstate["tokens"], rng, known, weights)
             return acts.astype(jnp.float32), maps.astype(jnp.float32)
 
         chunk, maps = jax.lax.cond(t % self.k == 0, replan,

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posa_jax.evaluate import resolve_policy, wilson
+from posa_jax.evaluate import prefix_of, resolve_policy, wilson
 from posa_jax.provenance import provenance
 from posa_jax.sim import expert_multi, scene as scene_lib, tasks
 from posa_jax.sim.task_env import TaskEnv
@@ -181,7 +181,8 @@ def evaluate_tasks(config, checkpoints: list[str], task_names: list[str], trials
                 label = "expert"
                 traj = jax.jit(expert_rollout(env, steps))(*tr.args)
             else:
-                label, pol, params, tok, _ = resolve_policy(spec, env, replan)
+                label, pol, params, tok, _ = resolve_policy(spec, env, replan,
+                                                            prefix_of(config))
                 tokens = jnp.asarray(tok(tr.instructions))
                 fn = jax.jit(policy_rollout(env, pol, steps))
                 traj = fn(params, tr.env_keys, tr.scenes, tr.goals, tokens,
@@ -196,6 +197,7 @@ def evaluate_tasks(config, checkpoints: list[str], task_names: list[str], trials
     table = stage_table(results)
     os.makedirs(output, exist_ok=True)
     out = dict(meta=dict(tasks=task_names, trials=trials, combos=split, replan_every=replan,
+                         prefix=list(prefix_of(config)),
                          **provenance()),
                results=results, table_markdown=table)
     with open(os.path.join(output, "results.json"), "w") as f:

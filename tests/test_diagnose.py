@@ -5,6 +5,7 @@ import importlib.util
 import json
 import pathlib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -127,13 +128,15 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     # evaluation scenes take the same closed_loop function
     mod.main(["--checkpoint", tiny_checkpoint, "--data-dir", str(data), "--split", "train",
               "--episodes", "1", "--samples", "2", "--scenes", "0", "--demo-scenes",
-              "--out", str(out)])
+              "--prefix-steps", "10", "--draws", "2", "--out", str(out)])
     res = json.loads(out.read_text())
+    # the closed loop inpainted 10 steps of each previous chunk, two noise draws of the scene
+    assert res["prefix_steps"] == 10 and res["prefix_schedule"] == "exp"
     off = res["offline"]
     assert off["frames"] >= 1 and off["joint_error_rad"] > 0 and off["spread_between_draws_rad"] > 0
     assert off["demo_joint_change_per_step_rad"] >= 0
     loop = res["demo_scenes_closed_loop"]
-    assert loop["episodes"] == 1 and 0 <= loop["success_rate"] <= 1
+    assert loop["episodes"] == 2 and 0 <= loop["success_rate"] <= 1
     assert loop["median_ee_travel_per_step_m"] >= 0 and loop["mean_path_length_m"] >= 0
     assert loop["closest_to_grasp_point_m"] > 0 and set(loop["ee_from_demo_m"]) == {
         "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
@@ -150,11 +153,66 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert res["start_chunk"] == {"episodes": 1}   # nor another episode to average
 
 
+def test_prefix_weights_closed_form():
+    """hard: 1 on the first p steps; linear: 1 - i / p; exp (real-time chunking, no delay):
+    c (e^c - 1) / (e - 1), c = (p - i) / (p + 1); all 0 from step p on."""
+    from posa_jax.policies import prefix_weights
+    np.testing.assert_array_equal(prefix_weights("hard", 3, 6), [1, 1, 1, 0, 0, 0])
+    np.testing.assert_allclose(prefix_weights("linear", 4, 6), [1, 0.75, 0.5, 0.25, 0, 0])
+    c = np.array([3, 2, 1]) / 4
+    np.testing.assert_allclose(prefix_weights("exp", 3, 5),
+                               list(c * np.expm1(c) / np.expm1(1)) + [0, 0], rtol=1e-6)
+    assert not prefix_weights("exp", 0, 5).any()
+    w = prefix_weights("exp", 20, 30)
+    assert (np.diff(w[:21]) < 0).all() and 0.8 < w[0] < 1
+
+
+def test_prefix_inpainting_keeps_the_committed_actions(tiny_checkpoint):
+    """LearnedPolicy(prefix_steps=p, "hard"): ``committed`` hands the next chunk the previous one's
+    actions from step ``replan_every`` on (none for the first chunk, t = 0), and a chunk
+    sampled with them comes back (decoded, relative to a new state) with those p actions
+    unchanged and the others sampled; all-zero weights give the plain chunk."""
+    from posa_jax import evaluate as E
+    from posa_jax.data import rlds
+    from posa_jax.sim.defaults import sim_config
+    from posa_jax.sim.env import GraspEnv
+    mod = load_module()
+    cfg, folder = E.load_checkpoint(tiny_checkpoint)
+    sc = sim_config()
+    sc.image_size = 32
+    env = GraspEnv(sc)
+    with pytest.raises(ValueError, match="prefix_steps=21 must be in"):
+        E.build_learned(cfg, folder, env, 10, (21, "exp"))
+    with pytest.raises(ValueError, match="unknown prefix schedule 'soft'; valid: exp"):
+        E.build_learned(cfg, folder, env, 10, (8, "soft"))
+    # -1 (the default): all the actions left of the previous chunk
+    assert E.build_learned(cfg, folder, env, 10)[0].prefix == 20
+    assert E.build_learned(cfg, folder, env, 30, (-1, "exp"))[0].prefix == 0
+    pol, params, tok = E.build_learned(cfg, folder, env, 10, (8, "hard"))
+    ep = rlds.load_dataset(str(pathlib.Path(tiny_checkpoint).parent / "data"), split="train")[0]
+    prev = jnp.asarray(ep["action"][None, :30])          # a "previous chunk" [1, 30, 17]
+    prev = prev.at[..., -1].set(jnp.arange(30) % 3 == 0)  # binary gripper commands
+    known, w = pol.committed(prev, 10)
+    np.testing.assert_array_equal(known[0, :20], prev[0, 10:])
+    np.testing.assert_array_equal(known[0, 20:], jnp.repeat(prev[:, -1], 10, axis=0))
+    assert w.shape == (1, 30, 1) and w[0, :, 0].tolist() == [1.0] * 8 + [0.0] * 22
+    assert not pol.committed(prev, 0)[1].any()
+    obs = mod.frame_obs(ep, 5)
+    tokens = jnp.asarray(tok([ep["language_instruction"]]))
+    fn = jax.jit(pol.chunk)
+    key = jax.random.PRNGKey(3)
+    acts, _ = fn(params, obs, tokens, key, known, w)
+    np.testing.assert_allclose(acts[0, :8], known[0, :8], atol=1e-4)
+    assert np.abs(acts[0, 8:, :-1] - known[0, 8:, :-1]).max() > 1e-3
+    plain, _ = fn(params, obs, tokens, key, known, 0 * w)
+    np.testing.assert_allclose(plain, jax.jit(pol.chunk)(params, obs, tokens, key)[0],
+                               atol=1e-5)
+
+
 def test_demo_scenes_are_rebuilt_from_metadata():
     """``demo_trials`` rebuilds each demo's scene and env key from its metadata as the
     generator built them (``generate.demo_scenes``), conditions mixed and the episodes' order
     kept; another seed gives another scene. ``expert_first_chunks`` reruns the expert there."""
-    import jax
     from posa_jax.data import generate
     from posa_jax.sim import objects, scene as scene_lib
     from posa_jax.sim.defaults import sim_config

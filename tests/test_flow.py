@@ -45,6 +45,28 @@ def test_euler_linear_field_in_tau_matches_riemann_sum():
     np.testing.assert_allclose(x1, [[9 / 20]], atol=1e-6)
 
 
+def test_inpainting_pins_known_entries_and_conditions_the_rest():
+    """Known entries (w = 1) ride their straight path to the known value and come out exact;
+    the others integrate a field that reads the known entry: v_j = x_0, so with 10 steps
+    x_j(1) = z0_j + sum_k dt ((1 - k dt) z0_0 + k dt K) (closed form)."""
+    n, dt = 10, 0.1
+    z0 = jnp.asarray([[0.3, -1.0, 2.0]])
+    known = jnp.asarray([[1.5, 9.0, 9.0]])           # only entry 0 is pinned
+    w = jnp.asarray([[1.0, 0.0, 0.0]])
+    field = lambda x, tau: jnp.broadcast_to(x[:, :1], x.shape)  # noqa: E731
+    x1 = np.asarray(euler_sample(field, z0, n, known=known, weights=w))
+    taus = np.arange(n) * dt
+    drift = np.sum(dt * ((1 - taus) * 0.3 + taus * 1.5))
+    np.testing.assert_allclose(x1, [[1.5, -1.0 + drift, 2.0 + drift]], atol=1e-5)
+    # all weights 1: the sample is the known chunk; all 0: the plain sampler
+    full = euler_sample(field, z0, n, known=known, weights=jnp.ones_like(w))
+    np.testing.assert_allclose(full, known, atol=1e-6)
+    np.testing.assert_array_equal(euler_sample(field, z0, n, known=known, weights=0 * w),
+                                  euler_sample(field, z0, n))
+    with pytest.raises(ValueError, match="both known and weights"):
+        euler_sample(field, z0, n, known=known)
+
+
 def test_timestep_embedding_shape_and_range():
     e = timestep_embedding(jnp.array([0.0, 0.5, 1.0]), 33)
     assert e.shape == (3, 33)

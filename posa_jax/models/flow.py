@@ -171,15 +171,34 @@ class FlowTransformer(nn.Module):
 
 
 def euler_sample(velocity_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
-                 z0: jnp.ndarray, num_steps: int, unroll: bool = False) -> jnp.ndarray:
+                 z0: jnp.ndarray, num_steps: int, unroll: bool = False,
+                 known: jnp.ndarray | None = None,
+                 weights: jnp.ndarray | None = None) -> jnp.ndarray:
     """Integrate dx/dtau = velocity_fn(x, tau) from tau = 0 (x = z0) to tau = 1 with
     ``num_steps`` equal Euler steps. z0 [B, ...]; velocity_fn gets tau [B]. Returns x_1.
     ``unroll``: the steps as straight-line code instead of a loop (same numbers; a longer
-    compile, one program without a loop for the GPU to launch)."""
+    compile, one program without a loop for the GPU to launch).
+
+    Inpainting (``known`` like z0, ``weights`` broadcastable to it, in [0, 1]): before every
+    step the entries are pulled onto the known values' own path, x <- w ((1 - tau) z0 +
+    tau known) + (1 - w) x, and x_1 <- w known + (1 - w) x_1 at the end, so w = 1 entries come
+    out as ``known`` and the network fills in the rest consistently with them (replacement
+    guidance; for chunks: the actions a receding-horizon policy already committed to)."""
     dt = 1.0 / num_steps
+    if (known is None) != (weights is None):
+        raise ValueError("euler_sample: pass both known and weights, or neither")
+
+    def pin(x, tau):
+        if known is None:
+            return x
+        w = weights.astype(x.dtype)
+        t = tau.reshape((-1,) + (1,) * (x.ndim - 1)).astype(x.dtype)
+        return w * ((1 - t) * z0 + t * known.astype(x.dtype)) + (1 - w) * x
 
     def body(k, x):
         tau = jnp.full((x.shape[0],), k * dt, jnp.float32)
+        x = pin(x, tau)
         return x + dt * velocity_fn(x, tau).astype(x.dtype)
 
-    return jax.lax.fori_loop(0, num_steps, body, z0, unroll=bool(unroll) or None)
+    x1 = jax.lax.fori_loop(0, num_steps, body, z0, unroll=bool(unroll) or None)
+    return pin(x1, jnp.ones((x1.shape[0],), jnp.float32))

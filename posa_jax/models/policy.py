@@ -303,11 +303,14 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
 
 def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
                    num_steps: int | None = None, return_encoding: bool = False,
-                   unroll: bool = False, cache_memory: bool = True):
+                   unroll: bool = False, cache_memory: bool = True,
+                   known: jnp.ndarray | None = None, weights: jnp.ndarray | None = None):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
     (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``),
     unrolled into straight-line code with ``unroll`` (``euler_sample``). ``cache_memory``: the
     observation's cross-attention keys/values computed once, not at every step (same numbers).
+    ``known`` [B,T,A] (normalised) with ``weights`` broadcastable to it: inpainting, the
+    weight-1 entries pinned to ``known`` (``euler_sample``).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
     validate_inputs(model.config, obs, OBS_KEYS)
     m = model.config.model
@@ -324,5 +327,5 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
         return model.apply(variables, x, tau, None if cache_memory else obs_tokens,
                            memory=memory, method=PosAPolicy.velocity)
 
-    actions = euler_sample(velocity, z0, steps, unroll)
+    actions = euler_sample(velocity, z0, steps, unroll, known, weights)
     return (actions, enc) if return_encoding else actions

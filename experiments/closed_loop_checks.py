@@ -1,0 +1,107 @@
+"""The closed-loop half of ``diagnose_policy.py``: rollouts of a policy in evaluation scenes or
+in the demos' own (rebuilt from their metadata), with motion, grasp-point and gripper numbers.
+
+    from closed_loop_checks import closed_loop, demo_trials
+    closed_loop(env, policy, params, tokenizer, demo_trials(env, episodes), episodes)
+"""
+
+from __future__ import annotations
+
+import posa_jax  # noqa: F401  (XLA CPU flag before jax)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from posa_jax import evaluate as E
+from posa_jax.data import generate
+from posa_jax.sim import objects, scene as scene_lib
+
+# compiled, as the generator runs it
+_demo_scenes = jax.jit(generate.demo_scenes, static_argnums=0)
+
+
+def demo_trials(env, episodes):
+    """The scenes the demos ``episodes`` were recorded in, rebuilt from their metadata (object,
+    seed, grid cell, condition) by the generator's own ``demo_scenes``: (scenes, env keys,
+    object names). The first observation of a rollout from them is the demo's first frame."""
+    metas = [ep["episode_metadata"] for ep in episodes]
+    parts = [_demo_scenes(  # one demo at a time: one compile per condition
+        scene_lib.make_prior(m["condition"], num_slots=int(env.cfg.num_slots),
+                             disk_radius=float(env.cfg.disk_radius)),
+        jnp.asarray([m["seed"]], jnp.int32),
+        jnp.asarray([objects.index_of(m["object"])], jnp.int32),
+        jnp.asarray([m["grid_cell"]], jnp.int32)) for m in metas]
+    scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs), *[p[k] for p in parts])
+                    for k in (0, 1))
+    return scenes, keys, [m["object"] for m in metas]
+
+
+def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, replan: int,
+                   hold: float = 0.01) -> dict:
+    """What the gripper did in closed loop: grip (command 0/1) and opening (m) [T, B] after
+    each control step, ended int [B] (steps the episode ran). An episode *grasped* at step t
+    when the command was closed for the 5 steps up to t and the fingers stayed more than
+    ``hold`` apart for the last 3 of them (stopped by an object; an empty hand closes to
+    about 1 mm). Returns the fractions of episodes that ever commanded a close, that grasped,
+    and of the grasping ones that later commanded open again; how many of those reopenings
+    came on a replan step (t % replan == 0, the first action of a new chunk); the mean first
+    close step (of the episodes that closed)."""
+    grip, opening = np.asarray(grip) > 0.5, np.asarray(opening)
+    t_len, b = grip.shape
+    live = np.arange(t_len)[:, None] < np.asarray(ended)[None]
+    grip = grip & live
+    closed_any = grip.any(0)
+    grasped, reopened, at_replan, first = np.zeros(b, bool), np.zeros(b, bool), [], []
+    for e in range(b):
+        g, o = grip[:, e], opening[:, e]
+        if closed_any[e]:
+            first.append(int(np.argmax(g)))
+        held = [t for t in range(4, t_len)
+                if g[t - 4:t + 1].all() and (o[t - 2:t + 1] > hold).all()]
+        if not held:
+            continue
+        grasped[e] = True
+        opens = np.flatnonzero(~g[held[0]:] & live[held[0]:, e]) + held[0]
+        if len(opens):
+            reopened[e] = True
+            at_replan.append(bool(opens[0] % replan == 0))
+    return dict(closed_episodes=float(closed_any.mean()), grasped_episodes=float(grasped.mean()),
+                reopened_after_grasp=float(reopened[grasped].mean()) if grasped.any() else None,
+                reopen_on_replan_step=float(np.mean(at_replan)) if at_replan else None,
+                mean_first_close_step=float(np.mean(first)) if first else None)
+
+
+def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> dict:
+    """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
+    ``demo_trials``, each scene ``draws`` times in one batch (another flow noise each). With
+    ``demos`` (the episodes of ``demo_trials``) also how far the end effector is from the
+    demo's at control steps 5, 10, 30 and 60 (m, mean), and
+    ``first_frame_error``: the largest |pixel difference| (0-255) between the first head-camera
+    image the policy saw and the demo's (0, or a level of float rounding at another batch size,
+    when the scenes were rebuilt right; another seed: ~200)."""
+    sc, keys, names = trials[:3]
+    if draws > 1:
+        sc, keys = (jax.tree.map(lambda x: jnp.concatenate([x] * draws), v) for v in (sc, keys))
+        names, demos = names * draws, None if demos is None else demos * draws
+    tokens = jnp.asarray(tok([objects.instruction(n) for n in names]))
+    rollout = E.make_rollout(env, pol, int(env.cfg.episode_length), record_obs=demos is not None)
+    traj = jax.device_get(jax.jit(rollout)(params, keys, sc, tokens, jax.random.PRNGKey(0)))
+    m = E.episode_metrics(traj)
+    ee = np.asarray(traj["ee"])                      # [T, B, 3], after each step
+    step = np.linalg.norm(np.diff(ee, axis=0), axis=-1)
+    out = dict(episodes=len(names), success_rate=float(m["success"].mean()),
+               median_ee_travel_per_step_m=float(np.median(step)),
+               mean_path_length_m=float(np.mean(m["path_length"])),
+               mean_reversals=float(np.mean(m["reversals"])),
+               closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
+    out["gripper"] = gripper_events(traj["grip"], traj["opening"], m["steps_run"],
+                                    int(getattr(pol, "k", 1)))
+    if demos is not None:
+        seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
+        demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)
+        out["first_frame_error"] = float(np.abs(seen - demo).max())
+        out["ee_from_demo_m"] = {str(t): float(np.mean([
+            np.linalg.norm(ee[t - 1, b] - ep["ee_pos"][min(t, len(ep["ee_pos"]) - 1)])
+            for b, ep in enumerate(demos)])) for t in (5, 10, 30, 60)}
+    return out
