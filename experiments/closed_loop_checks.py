@@ -38,7 +38,8 @@ def demo_trials(env, episodes):
 
 
 def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, replan: int,
-                   hold: float = 0.01) -> dict:
+                   hold: float = 0.01, ee_z: np.ndarray | None = None,
+                   lift: float = 0.05) -> dict:
     """What the gripper did in closed loop: grip (command 0/1) and opening (m) [T, B] after
     each control step, ended int [B] (steps the episode ran). An episode *grasped* at step t
     when the command was closed for the 5 steps up to t and the fingers stayed more than
@@ -46,13 +47,17 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
     about 1 mm). Returns the fractions of episodes that ever commanded a close, that grasped,
     and of the grasping ones that later commanded open again; how many of those reopenings
     came on a replan step (t % replan == 0, the first action of a new chunk); the mean first
-    close step (of the episodes that closed)."""
+    close step (of the episodes that closed). With ``ee_z`` [T, B] (end-effector height, m):
+    the fraction of the grasping episodes that raised the end effector by ``lift`` above its
+    height at the grasp while still closed (what success needs next), and the fraction that
+    instead lowered it by as much."""
     grip, opening = np.asarray(grip) > 0.5, np.asarray(opening)
     t_len, b = grip.shape
     live = np.arange(t_len)[:, None] < np.asarray(ended)[None]
     grip = grip & live
     closed_any = grip.any(0)
     grasped, reopened, at_replan, first = np.zeros(b, bool), np.zeros(b, bool), [], []
+    lifted, lowered = np.zeros(b, bool), np.zeros(b, bool)
     for e in range(b):
         g, o = grip[:, e], opening[:, e]
         if closed_any[e]:
@@ -66,10 +71,19 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
         if len(opens):
             reopened[e] = True
             at_replan.append(bool(opens[0] % replan == 0))
+        if ee_z is not None:
+            stop = int(opens[0]) if len(opens) else int(ended[e])
+            z = np.asarray(ee_z)[:, e]
+            dz = z[held[0]:max(stop, held[0] + 1)] - z[held[0]]
+            lifted[e], lowered[e] = dz.max() >= lift, dz.min() <= -lift
     return dict(closed_episodes=float(closed_any.mean()), grasped_episodes=float(grasped.mean()),
                 reopened_after_grasp=float(reopened[grasped].mean()) if grasped.any() else None,
                 reopen_on_replan_step=float(np.mean(at_replan)) if at_replan else None,
-                mean_first_close_step=float(np.mean(first)) if first else None)
+                mean_first_close_step=float(np.mean(first)) if first else None,
+                **({} if ee_z is None else dict(
+                    lifted_after_grasp=float(lifted[grasped].mean()) if grasped.any() else None,
+                    lowered_after_grasp=float(lowered[grasped].mean()) if grasped.any()
+                    else None)))
 
 
 def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> dict:
@@ -96,7 +110,8 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
                mean_reversals=float(np.mean(m["reversals"])),
                closest_to_grasp_point_m=float(np.mean(np.asarray(traj["dist"]).min(0))))
     out["gripper"] = gripper_events(traj["grip"], traj["opening"], m["steps_run"],
-                                    int(getattr(pol, "k", 1)))
+                                    int(getattr(pol, "k", 1)), ee_z=ee[..., 2],
+                                    lift=float(env.cfg.lift_height))
     if demos is not None:
         seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
         demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)

@@ -115,6 +115,16 @@ def test_gripper_events_closed_form():
     assert out["closed_episodes"] == 0.75 and out["grasped_episodes"] == 0.5
     assert out["reopened_after_grasp"] == 0.5 and out["reopen_on_replan_step"] == 1.0
     assert np.isclose(out["mean_first_close_step"], (2 + 4 + 1) / 3)
+    # heights: episode 0 rises 6 cm after its grasp (step 6) but only after reopening at 10;
+    # episode 3 rises 6 cm while closed; so 1 of 2 grasping episodes lifted, none lowered
+    z = np.full((t_len, 4), 0.2)
+    z[11:, 0] = 0.26
+    z[7:, 3] = 0.26
+    out = mod.gripper_events(grip, opening, np.array([t_len, t_len, t_len, 9]), 5, ee_z=z)
+    assert out["lifted_after_grasp"] == 0.5 and out["lowered_after_grasp"] == 0
+    z[8:, 0] = 0.1                                   # episode 0 sinks 10 cm before reopening
+    out = mod.gripper_events(grip, opening, np.array([t_len, t_len, t_len, 9]), 5, ee_z=z)
+    assert out["lowered_after_grasp"] == 0.5
     none = mod.gripper_events(np.zeros((5, 2)), np.full((5, 2), 0.09), np.array([5, 5]), 10)
     assert none["grasped_episodes"] == 0 and none["reopened_after_grasp"] is None
 
