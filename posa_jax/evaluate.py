@@ -96,7 +96,10 @@ def check_env_compatible(config, env: GraspEnv, path: str) -> None:
 
 
 def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
-                  prefix: tuple[int, str] = (-1, "exp")):
+                  prefix: tuple[int, str] | None = None):
+    """(LearnedPolicy, params, tokenizer) of an export folder; ``prefix`` (steps, schedule)
+    of its chunk inpainting, default ``eval_defaults``'s."""
+    prefix = prefix or prefix_of({})
     tokenizer = make_tokenizer(config)
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
     like = jax.eval_shape(lambda r: policy_lib.init_params(model, r), jax.random.key(0))
@@ -268,9 +271,10 @@ def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) ->
 
 
 def resolve_policy(spec: str, env: GraspEnv, replan_every: int,
-                   prefix: tuple[int, str] = (-1, "exp")):
+                   prefix: tuple[int, str] | None = None):
     """(label, policy, params, tokenizer, arch_key) for a checkpoint path or expert/random;
-    ``prefix``: ``LearnedPolicy``'s inpainted prefix (steps, schedule)."""
+    ``prefix``: ``LearnedPolicy``'s inpainted prefix (steps, schedule; ``build_learned``)."""
+    prefix = prefix or prefix_of({})
     if spec in ("expert", "random"):
         pol = policies.ExpertPolicy(env) if spec == "expert" else policies.RandomPolicy(env)
         return spec, pol, None, ByteTokenizer(), spec
