@@ -52,6 +52,7 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
     height at the grasp while still closed (what success needs next), and the fraction that
     instead lowered it by as much."""
     grip, opening = np.asarray(grip) > 0.5, np.asarray(opening)
+    ee_z = None if ee_z is None else np.asarray(ee_z)
     t_len, b = grip.shape
     live = np.arange(t_len)[:, None] < np.asarray(ended)[None]
     grip = grip & live
@@ -73,8 +74,7 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
             at_replan.append(bool(opens[0] % replan == 0))
         if ee_z is not None:
             stop = int(opens[0]) if len(opens) else int(ended[e])
-            z = np.asarray(ee_z)[:, e]
-            dz = z[held[0]:max(stop, held[0] + 1)] - z[held[0]]
+            dz = ee_z[held[0]:max(stop, held[0] + 1), e] - ee_z[held[0], e]
             lifted[e], lowered[e] = dz.max() >= lift, dz.min() <= -lift
     return dict(closed_episodes=float(closed_any.mean()), grasped_episodes=float(grasped.mean()),
                 reopened_after_grasp=float(reopened[grasped].mean()) if grasped.any() else None,
