@@ -30,6 +30,7 @@ import jax  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
+from posa_jax import compile_cache  # noqa: E402
 from posa_jax.config import load_config_file  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
@@ -58,12 +59,15 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=10.0, help="time per measurement")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
+    # compiles here then also serve a training run that follows on the same machine
+    cache = compile_cache.enable()
     cfg = load_config_file(args.config)
     if args.quick:
         args.episodes, args.length, args.seconds = 8, 40, 2.0
         cfg.train.batch_size = 8
     result = dict(config=args.config, batch_size=cfg.train.batch_size,
-                  image_size=cfg.model.image_size, provenance=provenance(), synthetic=dict(
+                  image_size=cfg.model.image_size, provenance=provenance(),
+                  compile_cache=cache is not None, synthetic=dict(
                       episodes=args.episodes, length=args.length))
 
     def save():
