@@ -57,13 +57,64 @@ def test_model_names_and_contact_filter():
     types = {m.geom(g).name: m.geom_type[g] for g in range(m.ngeom)}
     bad = {mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID}
     assert not any(types[n] in bad for n in colliding)
-    # candidate pairs MJX sees: object geoms x (table + 2 pads)
+    # pads touch the table and objects, objects touch the table; pads never touch each other
+    bit = lambda a, b: bool(m.geom_contype[a] & m.geom_conaffinity[b]  # noqa: E731
+                            or m.geom_contype[b] & m.geom_conaffinity[a])
+    g = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+         for n in ("table", "left_pad", "right_pad", "obj0_box", "obj1_cap")}
+    assert bit(g["left_pad"], g["table"]) and bit(g["obj0_box"], g["table"])
+    assert bit(g["left_pad"], g["obj0_box"]) and not bit(g["left_pad"], g["right_pad"])
+    assert not bit(g["obj0_box"], g["obj1_cap"])
+    # candidate pairs MJX sees: object geoms x (table + pads), pads x table
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
     mujoco.mj_forward(m, d)
     for i in range(d.ncon):
         names = {m.geom(d.contact[i].geom1).name, m.geom(d.contact[i].geom2).name}
         assert names & {"table", "left_pad", "left_pad2", "right_pad", "right_pad2"}
+
+
+def _tcp_target_qpos(m, d, target, iters: int = 200):
+    """Arm joints [7] that put the TCP at ``target`` [3] with the home orientation, by damped
+    least squares on the kinematics alone (no contacts: the table does not stop it here)."""
+    ids = assets.model_ids(m)
+    s = mujoco.MjData(m)
+    s.qpos[:] = d.qpos
+    mujoco.mj_kinematics(m, s)
+    r0 = s.site_xmat[ids.tcp_site].reshape(3, 3).copy()
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for _ in range(iters):
+        mujoco.mj_kinematics(m, s)
+        mujoco.mj_comPos(m, s)
+        mujoco.mj_jacSite(m, s, jp, jr, ids.tcp_site)
+        r = s.site_xmat[ids.tcp_site].reshape(3, 3)
+        err = np.concatenate([target - s.site_xpos[ids.tcp_site],
+                              0.5 * np.cross(r.T, r0.T).sum(0)])
+        jac = np.concatenate([jp[:, ids.arm_dof], jr[:, ids.arm_dof]])
+        s.qpos[ids.arm_qpos] += jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
+    mujoco.mj_kinematics(m, s)
+    return s.qpos[ids.arm_qpos].copy(), s.site_xpos[ids.tcp_site].copy()
+
+
+def test_pads_stop_the_hand_at_the_table():
+    """Joint targets ramped over 1 s (TCP about 0.3 m/s, a fast policy's pace) toward a pose
+    that would bury the TCP 6 cm in the table: the pads (7 mm spheres at the TCP's height)
+    land on the table and the TCP stays above it, in MuJoCo C."""
+    m = assets.load_model()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    ids = assets.model_ids(m)
+    q0 = d.qpos[ids.arm_qpos].copy()
+    q, reached = _tcp_target_qpos(m, d, np.array([0.45, 0.0, -0.06]))
+    assert reached[2] < -0.05, reached  # the kinematic target is well below the table top
+    n, low = int(1.0 / m.opt.timestep), np.inf
+    for i in range(n + 200):
+        d.ctrl[:7] = q0 + min(1.0, i / n) * (q - q0)
+        mujoco.mj_step(m, d)
+        low = min(low, d.site_xpos[ids.tcp_site][2])
+    assert np.all(np.isfinite(d.qpos))
+    assert low > 0.002, low  # without pad-table contacts it would reach -6 cm
+    assert abs(d.site_xpos[ids.tcp_site][:2] - reached[:2]).max() < 0.05
 
 
 def test_mjx_matches_mujoco_without_contacts():

@@ -18,11 +18,13 @@ Public names (stable; the renderer and the env look them up):
   lights   "sun" (directional)
   materials "default", "table_mat" (mjx.ray needs at least one material in the model)
 
-Contacts, chosen for MJX speed (DESIGN.md sec 7): only object geoms vs the table plane and
-object geoms vs the pads can touch. contype/conaffinity bits: objects (1, 0), table (0, 1),
-pads (0, 1), everything else (0, 0). Objects do not touch each other (placements never
-overlap; a carried target passing through a distractor is not modelled). Pads do not touch
-the table (the expert keeps the TCP above it). Each finger has two small pad spheres 18 mm
+Contacts, chosen for MJX speed (DESIGN.md sec 7): object geoms vs the table plane, object
+geoms vs the pads, and the pads vs the table. contype/conaffinity bits: objects (1, 0),
+table (0, 3), pads (2, 1), everything else (0, 0). Objects do not touch each other
+(placements never overlap; a carried target passing through a distractor is not modelled).
+The pads touching the table stop a hand that is driven down into it (the expert keeps its
+TCP at least 1.5 cm up, a learned policy may not); the pads are the hand's lowest points in a
+top-down grasp, so the rest of the hand and the arm stay contact-free. Each finger has two small pad spheres 18 mm
 apart along the hand's x axis: one contact point per sphere and object part, and two points
 per side resist the object swinging about the closing axis (box pads would cost box-box's 8
 contacts, capsule pads give ill-defined points against parallel capsules). MJX computes every
@@ -130,10 +132,10 @@ def _arm_xml() -> str:
                       <geom name="left_finger" type="box" size="0.009 0.005 0.025"
                             pos="0 0.011 0.028" rgba="0.2 0.2 0.22 1"/>
                       <geom name="left_pad" type="sphere" size="0.007" pos="-0.009 0.007 0.045"
-                            rgba="0.1 0.1 0.1 1" contype="0" conaffinity="1"
+                            rgba="0.1 0.1 0.1 1" contype="2" conaffinity="1"
                             friction="1.5 0.01 0.001"/>
                       <geom name="left_pad2" type="sphere" size="0.007" pos="0.009 0.007 0.045"
-                            rgba="0.1 0.1 0.1 1" contype="0" conaffinity="1"
+                            rgba="0.1 0.1 0.1 1" contype="2" conaffinity="1"
                             friction="1.5 0.01 0.001"/>
                     </body>
                     <body name="right_finger" pos="0 0 0.015" gravcomp="1">
@@ -143,10 +145,10 @@ def _arm_xml() -> str:
                       <geom name="right_finger" type="box" size="0.009 0.005 0.025"
                             pos="0 -0.011 0.028" rgba="0.2 0.2 0.22 1"/>
                       <geom name="right_pad" type="sphere" size="0.007" pos="-0.009 -0.007 0.045"
-                            rgba="0.1 0.1 0.1 1" contype="0" conaffinity="1"
+                            rgba="0.1 0.1 0.1 1" contype="2" conaffinity="1"
                             friction="1.5 0.01 0.001"/>
                       <geom name="right_pad2" type="sphere" size="0.007" pos="0.009 -0.007 0.045"
-                            rgba="0.1 0.1 0.1 1" contype="0" conaffinity="1"
+                            rgba="0.1 0.1 0.1 1" contype="2" conaffinity="1"
                             friction="1.5 0.01 0.001"/>
                     </body>
                   </body>
@@ -219,7 +221,7 @@ def build_mjcf(num_slots: int = DEFAULT_NUM_SLOTS, box_pairs: tuple = ()) -> str
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" rgba="0.45 0.45 0.42 1"
           contype="0" conaffinity="0"/>
     <geom name="table" type="plane" size="0.55 0.75 0.1" pos="0.35 0 0"
-          rgba="0.62 0.5 0.38 1" contype="0" conaffinity="1" friction="0.8 0.02 0.001"/>
+          rgba="0.62 0.5 0.38 1" contype="0" conaffinity="3" friction="0.8 0.02 0.001"/>
     {_arm_xml()}
     {slots}
   </worldbody>
