@@ -18,21 +18,21 @@ Public names (stable; the renderer and the env look them up):
   lights   "sun" (directional)
   materials "default", "table_mat" (mjx.ray needs at least one material in the model)
 
-Contacts, chosen for MJX speed (DESIGN.md sec 7): object geoms vs the table plane, object
-geoms vs the pads, and the pads vs the table. contype/conaffinity bits: objects (1, 0),
-table (0, 3), pads (2, 1), everything else (0, 0). Objects do not touch each other
-(placements never overlap; a carried target passing through a distractor is not modelled).
-The pads touching the table stop a hand that is driven down into it (the expert keeps its
-TCP at least 1.5 cm up, a learned policy may not); the pads are the hand's lowest points in a
-top-down grasp, so the rest of the hand and the arm stay contact-free. Each finger has two small pad spheres 18 mm
-apart along the hand's x axis: one contact point per sphere and object part, and two points
-per side resist the object swinging about the closing axis (box pads would cost box-box's 8
-contacts, capsule pads give ill-defined points against parallel capsules). MJX computes every
-candidate pair's contacts and hands them all to the solver, touching or not, so the custom
-numeric ``max_geom_pairs`` keeps the nearest 8 pairs per collision group (pad spheres x 5
-slots = 20 pairs per group otherwise); MuJoCo C ignores it. Task worlds (``tasks.py``) may add
-explicit box-box ``<pair>``s between slots (``build_mjcf(box_pairs=...)``: a lid on its box);
-the grasp world has none.
+Contacts, chosen for MJX speed (DESIGN.md sec 7): object geoms vs the table plane, object geoms
+vs the pads, and the pads vs the table. contype/conaffinity bits: objects (1, 0), table (0, 3),
+pads (2, 1), everything else (0, 0). Objects do not touch each other (placements never overlap;
+a carried target passing through a distractor is not modelled). The pads touching the table
+stop a hand that is driven down into it (the expert keeps its TCP at least 1.5 cm up, a learned
+policy may not); the pads are the hand's lowest points in a top-down grasp, so the rest of the
+hand and the arm stay contact-free. Each finger has two small pad spheres 18 mm apart along the
+hand's x axis: one contact point per sphere and object part, and two points per side resist the
+object swinging about the closing axis (box pads would cost box-box's 8 contacts, capsule pads
+give ill-defined points against parallel capsules). MJX computes every candidate pair's
+contacts and hands them all to the solver, touching or not, so the custom numeric
+``max_geom_pairs`` keeps the nearest 8 pairs per collision group (pad spheres x 5 slots = 20
+pairs per group otherwise); MuJoCo C ignores it. Task worlds (``tasks.py``) may add explicit
+box-box ``<pair>``s between slots (``build_mjcf(box_pairs=...)``: a lid on its box); the grasp
+world has none.
 
 Object slots: every slot has exactly one box and one capsule (capsule-box, capsule-sphere,
 box-sphere, plane-box, plane-capsule are MJX-supported; cylinders and ellipsoids avoided).
