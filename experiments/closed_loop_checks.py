@@ -11,11 +11,12 @@ import posa_jax  # noqa: F401  (XLA CPU flag before jax)
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from posa_jax import evaluate as E
 from posa_jax.data import generate
-from posa_jax.sim import objects, scene as scene_lib
+from posa_jax.sim import assets, objects, scene as scene_lib
 
 # compiled, as the generator runs it
 _demo_scenes = jax.jit(generate.demo_scenes, static_argnums=0)
@@ -35,6 +36,16 @@ def demo_trials(env, episodes):
     scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs), *[p[k] for p in parts])
                     for k in (0, 1))
     return scenes, keys, [m["object"] for m in metas]
+
+
+def first_grasp(grip: np.ndarray, opening: np.ndarray, hold: float = 0.01) -> int | None:
+    """The first step t at which one episode's gripper command (bool [T]) was closed for the 5
+    steps up to t while the fingers (opening [T], m) stayed more than ``hold`` apart for the
+    last 3 of them: stopped by an object. None if it never grasped."""
+    for t in range(4, len(grip)):
+        if grip[t - 4:t + 1].all() and (opening[t - 2:t + 1] > hold).all():
+            return t
+    return None
 
 
 def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, replan: int,
@@ -63,18 +74,17 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
         g, o = grip[:, e], opening[:, e]
         if closed_any[e]:
             first.append(int(np.argmax(g)))
-        held = [t for t in range(4, t_len)
-                if g[t - 4:t + 1].all() and (o[t - 2:t + 1] > hold).all()]
-        if not held:
+        h = first_grasp(g, o, hold)
+        if h is None:
             continue
         grasped[e] = True
-        opens = np.flatnonzero(~g[held[0]:] & live[held[0]:, e]) + held[0]
+        opens = np.flatnonzero(~g[h:] & live[h:, e]) + h
         if len(opens):
             reopened[e] = True
             at_replan.append(bool(opens[0] % replan == 0))
         if ee_z is not None:
             stop = int(opens[0]) if len(opens) else int(ended[e])
-            dz = ee_z[held[0]:max(stop, held[0] + 1), e] - ee_z[held[0], e]
+            dz = ee_z[h:max(stop, h + 1), e] - ee_z[h, e]
             lifted[e], lowered[e] = dz.max() >= lift, dz.min() <= -lift
     return dict(closed_episodes=float(closed_any.mean()), grasped_episodes=float(grasped.mean()),
                 reopened_after_grasp=float(reopened[grasped].mean()) if grasped.any() else None,
@@ -86,6 +96,75 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
                     else None)))
 
 
+def tcp_height_fn(num_slots: int):
+    """q [N, 7] arm joints -> TCP height [N] (m), by MuJoCo C forward kinematics of the world's
+    arm (the same for every scene)."""
+    model = assets.load_model(int(num_slots))
+    data, ids = mujoco.MjData(model), assets.model_ids(model)
+
+    def tcp_height(q):
+        out = []
+        for row in np.asarray(q, np.float64):
+            data.qpos[ids.arm_qpos] = row
+            mujoco.mj_kinematics(model, data)
+            out.append(data.site_xpos[ids.tcp_site][2])
+        return np.asarray(out)
+
+    return tcp_height
+
+
+def demo_hold_opening(ep, settle: int = 5) -> float | None:
+    """A demo's finger opening (m) while it holds its object: the median over the steps from
+    ``settle`` after its first close command to its end; None if it never closes."""
+    g = np.asarray(ep["action"])[:, -1] > 0.5
+    if not g.any():
+        return None
+    c = int(np.argmax(g))
+    return float(np.median(np.asarray(ep["state"])[c + settle:, 7][g[c + settle:]]))
+
+
+def post_grasp_plans(grip, opening, plan, ee_z, ended, replan: int, tcp_height,
+                     lift: float = 0.05, hold_opening=None, tol: float = 0.002,
+                     hold: float = 0.01) -> dict:
+    """What the policy planned right after each grasp (``first_grasp``): at the first replan
+    step r after it (r % replan == 0; episodes with r >= ended are skipped), the executed
+    chunk ``plan`` [T, B, K, 17] planned at r: whether its TCP height at its last step (joint
+    targets, ``tcp_height``) is at least ``lift`` above the TCP at r (``plans_lift``), whether
+    it keeps the gripper closed for its first ``replan`` steps (``plans_closed``), and whether
+    the TCP rose by ``lift`` within the next K steps (``lifted``). grip, opening, ee_z [T, B];
+    ended int [B]. With ``hold_opening`` [B] (each episode's demo holding its object, m; None
+    entries skipped), the same split into grasps whose opening at r is within ``tol`` of it
+    (``as_demo``: the object held as the demo held it) and the others."""
+    grip, opening, ee_z = np.asarray(grip) > 0.5, np.asarray(opening), np.asarray(ee_z)
+    plan, t_len = np.asarray(plan), grip.shape[0]
+    rows = []
+    for e in range(grip.shape[1]):
+        h = first_grasp(grip[:, e], opening[:, e], hold)
+        if h is None:
+            continue
+        r = (h // replan + 1) * replan
+        if r >= min(t_len, int(ended[e])):
+            continue
+        chunk, z = plan[r, e], ee_z[r - 1, e]
+        horizon = min(t_len - 1, r + chunk.shape[0] - 1)
+        row = dict(plans_lift=bool(tcp_height(chunk[-1:, 9:16])[0] - z >= lift),
+                   plans_closed=bool((chunk[:replan, -1] > 0.5).all()),
+                   lifted=bool(ee_z[r:horizon + 1, e].max() - z >= lift))
+        if hold_opening is not None and hold_opening[e] is not None:
+            row["as_demo"] = bool(abs(opening[r, e] - hold_opening[e]) <= tol)
+        rows.append(row)
+
+    def share(sel):
+        return dict(grasps=len(sel), **{k: float(np.mean([r[k] for r in sel])) if sel else None
+                                        for k in ("plans_lift", "plans_closed", "lifted")})
+
+    out = share(rows)
+    if hold_opening is not None:
+        out["held_as_demo"] = share([r for r in rows if r.get("as_demo") is True])
+        out["held_otherwise"] = share([r for r in rows if r.get("as_demo") is False])
+    return out
+
+
 def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> dict:
     """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
     ``demo_trials``, each scene ``draws`` times in one batch (another flow noise each). With
@@ -93,7 +172,9 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
     demo's at control steps 5, 10, 30 and 60 (m, mean), and
     ``first_frame_error``: the largest |pixel difference| (0-255) between the first head-camera
     image the policy saw and the demo's (0, or a level of float rounding at another batch size,
-    when the scenes were rebuilt right; another seed: ~200)."""
+    when the scenes were rebuilt right; another seed: ~200), and ``post_grasp``
+    (``post_grasp_plans``: did the chunk planned after each grasp lift, split by whether the
+    object is held as the demo held it)."""
     sc, keys, names = trials[:3]
     if draws > 1:
         sc, keys = (jax.tree.map(lambda x: jnp.concatenate([x] * draws), v) for v in (sc, keys))
@@ -119,4 +200,9 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
         out["ee_from_demo_m"] = {str(t): float(np.mean([
             np.linalg.norm(ee[t - 1, b] - ep["ee_pos"][min(t, len(ep["ee_pos"]) - 1)])
             for b, ep in enumerate(demos)])) for t in (5, 10, 30, 60)}
+        if "plan" in traj:
+            out["post_grasp"] = post_grasp_plans(
+                traj["grip"], traj["opening"], traj["plan"], ee[..., 2], m["steps_run"],
+                int(pol.k), tcp_height_fn(env.cfg.num_slots), float(env.cfg.lift_height),
+                [demo_hold_opening(ep) for ep in demos])
     return out

@@ -56,7 +56,8 @@ from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from closed_loop_checks import closed_loop, demo_trials, gripper_events  # noqa: E402,F401
+from closed_loop_checks import (closed_loop, demo_hold_opening, demo_trials,  # noqa: E402,F401
+                                gripper_events, post_grasp_plans, tcp_height_fn)
 
 JOINTS = slice(9, 16)  # joint targets in the 17-D action
 

@@ -122,7 +122,8 @@ def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False
     """fn(params, env_keys [B], scenes [B], tokens [B, L], rng) -> traj dict of [T, B, ...]:
     ee [3], dist (to the grasp point), grip (the gripper command executed), opening (finger
     opening after the step, m), success, done, failed; with ``record_obs`` also the images the
-    policy saw and its info (anchor maps)."""
+    policy saw and its info (a learned policy's anchor maps and ``plan``, the chunk [30, 17] it
+    is executing)."""
     expert = Expert(env)
 
     def rollout(params, env_keys, scenes, tokens, rng):

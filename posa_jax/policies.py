@@ -160,7 +160,7 @@ class LearnedPolicy:
         chunk, maps = jax.lax.cond(t % self.k == 0, replan,
                                    lambda _: (pstate["chunk"], pstate["maps"]), None)
         pstate = dict(pstate, chunk=chunk, maps=maps)
-        return pstate, chunk[:, t % self.k], {"maps": maps}
+        return pstate, chunk[:, t % self.k], {"maps": maps, "plan": chunk}
 
 
 class ExpertPolicy:

@@ -129,6 +129,59 @@ def test_gripper_events_closed_form():
     assert none["grasped_episodes"] == 0 and none["reopened_after_grasp"] is None
 
 
+def test_post_grasp_plans_closed_form():
+    """Three episodes grasp at step 4 (closed from 0, fingers stopped at 6 / 6 / 3 cm); the
+    first replan after it is step 5 (replan=5). Their chunks planned there end 8 / 1 / 8 cm
+    above the TCP (a stand-in height function: the first joint target is the height), keep
+    closed / reopen / keep closed; episode 0 then rises 6 cm. Episode 3 never grasps; episode
+    4 grasps but ends before a replan."""
+    mod = load_module()
+    t_len, b, k = 12, 5, 6
+    grip = np.ones((t_len, b))
+    grip[:, 3] = 0
+    opening = np.tile([0.06, 0.06, 0.03, 0.09, 0.06], (t_len, 1))
+    z = np.full((t_len, b), 0.02)
+    z[7:, 0] = 0.08
+    plan = np.ones((t_len, b, k, 17))
+    plan[5, :, -1, 9] = [0.10, 0.03, 0.10, 0.10, 0.10]
+    plan[5, 1, 2, -1] = 0
+    height = lambda q: np.asarray(q)[:, 0]  # noqa: E731
+    ended = np.array([t_len, t_len, t_len, t_len, 5])
+    out = mod.post_grasp_plans(grip, opening, plan, z, ended, 5, height)
+    assert out == dict(grasps=3, plans_lift=2 / 3, plans_closed=2 / 3, lifted=1 / 3)
+    # held as the demo held it: within 2 mm of the demo's 6.1 cm (episodes 0 and 1)
+    out = mod.post_grasp_plans(grip, opening, plan, z, ended, 5, height,
+                               hold_opening=[0.061, 0.061, 0.061, 0.061, None])
+    assert out["held_as_demo"] == dict(grasps=2, plans_lift=0.5, plans_closed=0.5, lifted=0.5)
+    assert out["held_otherwise"] == dict(grasps=1, plans_lift=1.0, plans_closed=1.0, lifted=0.0)
+    none = mod.post_grasp_plans(grip * 0, opening, plan, z, ended, 5, height,
+                                hold_opening=[None] * 5)
+    assert none["grasps"] == 0 and none["plans_lift"] is None
+    assert none["held_as_demo"]["grasps"] == 0
+
+
+def test_tcp_height_and_demo_hold_opening():
+    """The FK height function against MuJoCo C at the home pose; a demo's hold opening is the
+    median opening once its close has settled."""
+    import mujoco
+    from posa_jax.sim import assets
+    mod = load_module()
+    m = assets.load_model()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    ids = assets.model_ids(m)
+    h = mod.tcp_height_fn(len(ids.obj_body))(d.qpos[ids.arm_qpos][None])
+    np.testing.assert_allclose(h, [d.site_xpos[ids.tcp_site][2]], atol=1e-9)
+    act = np.zeros((20, 17))
+    act[8:, -1] = 1
+    state = np.zeros((20, 17))
+    state[:, 7] = np.r_[np.full(10, 0.08), np.full(10, 0.05)]
+    state[15, 7] = 0.051
+    assert mod.demo_hold_opening({"action": act, "state": state}) == 0.05
+    assert mod.demo_hold_opening({"action": act * 0, "state": state}) is None
+
+
 @pytest.mark.slow
 def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_path):
     mod = load_module()
@@ -151,6 +204,7 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert loop["closest_to_grasp_point_m"] > 0 and set(loop["ee_from_demo_m"]) == {
         "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
     assert 0 <= loop["gripper"]["closed_episodes"] <= 1
+    assert set(loop["post_grasp"]) >= {"grasps", "held_as_demo", "held_otherwise"}
     assert set(res["gripper_timing"]) == {"close_step_late_by", "starts_closed_after_close"}
     # synthetic demo images are not renders of their scene: the check says so
     assert loop["first_frame_error"] > 10
