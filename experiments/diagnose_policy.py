@@ -227,13 +227,18 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
     return out
 
 
-def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16)) -> dict:
+def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16),
+                   tcp_height=None) -> dict:
     """Offline, at frames ``offsets`` steps from each demo's first close command c: the
     sampled chunk's first closed step minus the demo's (steps; positive: the policy closes
     later; a chunk with no close counts as 30), and after c whether the chunk starts closed.
     A receding-horizon policy that executes ``replan`` steps of each chunk never closes while
-    every new chunk puts the close at or past ``replan``."""
+    every new chunk puts the close at or past ``replan``. With ``tcp_height`` (joints [N, 7]
+    -> TCP height [N], ``closed_loop_checks.tcp_height_fn``), after c also how far the chunk's
+    last joint targets would raise the TCP above its height at the frame, and how far the
+    demo's own target that many steps on does (m, means: does the policy plan the lift?)."""
     late, starts_closed = {o: [] for o in offsets if o <= 0}, {o: [] for o in offsets if o > 0}
+    rise, demo_rise = {o: [] for o in starts_closed}, {o: [] for o in starts_closed}
     for e, ep in enumerate(episodes):
         g = np.asarray(ep["action"])[:, -1] > 0.5
         if not g.any():
@@ -250,9 +255,20 @@ def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16)) -> dic
                 late[o].append((int(np.argmax(pg)) if pg.any() else len(pg)) - (c - t))
             else:
                 starts_closed[o].append(bool(pg[0]))
-    return dict(close_step_late_by={str(o): float(np.mean(v)) for o, v in late.items() if v},
-                starts_closed_after_close={str(o): float(np.mean(v))
-                                           for o, v in starts_closed.items() if v})
+                if tcp_height is not None:
+                    z, act = float(ep["ee_pos"][t][2]), np.asarray(ep["action"])
+                    rise[o].append(float(tcp_height(np.asarray(acts)[0, -1:, JOINTS])[0]) - z)
+                    k = min(t + len(pg) - 1, len(act) - 1)
+                    demo_rise[o].append(float(tcp_height(act[k:k + 1, JOINTS])[0]) - z)
+    out = dict(close_step_late_by={str(o): float(np.mean(v)) for o, v in late.items() if v},
+               starts_closed_after_close={str(o): float(np.mean(v))
+                                          for o, v in starts_closed.items() if v})
+    if tcp_height is not None:
+        out["planned_rise_after_close_m"] = {str(o): float(np.mean(v))
+                                             for o, v in rise.items() if v}
+        out["demo_rise_after_close_m"] = {str(o): float(np.mean(v))
+                                          for o, v in demo_rise.items() if v}
+    return out
 
 
 def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int) -> dict:
@@ -262,7 +278,8 @@ def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int)
             ("offline", lambda: offline(fn, tok, eps, samples)),
             ("anchors", lambda: anchor_quality(pol, fn, tok, eps, cfg.model.refine)),
             ("image_dependence", lambda: image_dependence(fn, tok, eps)),
-            ("gripper_timing", lambda: gripper_timing(fn, tok, eps))):
+            ("gripper_timing", lambda: gripper_timing(
+                fn, tok, eps, tcp_height=tcp_height_fn(env.cfg.num_slots)))):
         out[name] = run()
         print(json.dumps(out[name]), flush=True)
     resampled = expert_first_chunks(env, eps, expert_draws) if expert_draws > 0 and \

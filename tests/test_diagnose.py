@@ -205,7 +205,9 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
         "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
     assert 0 <= loop["gripper"]["closed_episodes"] <= 1
     assert set(loop["post_grasp"]) >= {"grasps", "held_as_demo", "held_otherwise"}
-    assert set(res["gripper_timing"]) == {"close_step_late_by", "starts_closed_after_close"}
+    assert set(res["gripper_timing"]) == {"close_step_late_by", "starts_closed_after_close",
+                                          "planned_rise_after_close_m",
+                                          "demo_rise_after_close_m"}
     # synthetic demo images are not renders of their scene: the check says so
     assert loop["first_frame_error"] > 10
     assert "closed_loop" not in res and "expert_closed_loop" not in res  # --scenes 0
