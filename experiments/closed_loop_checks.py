@@ -125,7 +125,7 @@ def demo_hold_opening(ep, settle: int = 5) -> float | None:
 
 def post_grasp_plans(grip, opening, plan, ee_z, ended, replan: int, tcp_height,
                      lift: float = 0.05, hold_opening=None, tol: float = 0.002,
-                     hold: float = 0.01) -> dict:
+                     hold: float = 0.01, yaw_err=None) -> dict:
     """What the policy planned right after each grasp (``first_grasp``): at the first replan
     step r after it (r % replan == 0; episodes with r >= ended are skipped), the executed
     chunk ``plan`` [T, B, K, 17] planned at r: whether its TCP height at its last step (joint
@@ -134,7 +134,8 @@ def post_grasp_plans(grip, opening, plan, ee_z, ended, replan: int, tcp_height,
     the TCP rose by ``lift`` within the next K steps (``lifted``). grip, opening, ee_z [T, B];
     ended int [B]. With ``hold_opening`` [B] (each episode's demo holding its object, m; None
     entries skipped), the same split into grasps whose opening at r is within ``tol`` of it
-    (``as_demo``: the object held as the demo held it) and the others."""
+    (``as_demo``: the object held as the demo held it) and the others. With ``yaw_err`` [T, B]
+    (rad, the rollout's): also each group's mean yaw error at the grasp step, in degrees."""
     grip, opening, ee_z = np.asarray(grip) > 0.5, np.asarray(opening), np.asarray(ee_z)
     plan, t_len = np.asarray(plan), grip.shape[0]
     rows = []
@@ -150,13 +151,18 @@ def post_grasp_plans(grip, opening, plan, ee_z, ended, replan: int, tcp_height,
         row = dict(plans_lift=bool(tcp_height(chunk[-1:, 9:16])[0] - z >= lift),
                    plans_closed=bool((chunk[:replan, -1] > 0.5).all()),
                    lifted=bool(ee_z[r:horizon + 1, e].max() - z >= lift))
+        if yaw_err is not None:
+            row["yaw_error_deg"] = float(np.degrees(np.asarray(yaw_err)[h, e]))
         if hold_opening is not None and hold_opening[e] is not None:
             row["as_demo"] = bool(abs(opening[r, e] - hold_opening[e]) <= tol)
         rows.append(row)
 
+    keys = ("plans_lift", "plans_closed", "lifted") + (
+        () if yaw_err is None else ("yaw_error_deg",))
+
     def share(sel):
         return dict(grasps=len(sel), **{k: float(np.mean([r[k] for r in sel])) if sel else None
-                                        for k in ("plans_lift", "plans_closed", "lifted")})
+                                        for k in keys})
 
     out = share(rows)
     if hold_opening is not None:
@@ -204,5 +210,5 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
             out["post_grasp"] = post_grasp_plans(
                 traj["grip"], traj["opening"], traj["plan"], ee[..., 2], m["steps_run"],
                 int(pol.k), tcp_height_fn(env.cfg.num_slots), float(env.cfg.lift_height),
-                [demo_hold_opening(ep) for ep in demos])
+                [demo_hold_opening(ep) for ep in demos], yaw_err=traj.get("yaw_err"))
     return out

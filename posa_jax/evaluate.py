@@ -120,10 +120,10 @@ def prefix_of(config) -> tuple[int, str]:
 # ----------------------------------------------------------------------------- rollout
 def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False):
     """fn(params, env_keys [B], scenes [B], tokens [B, L], rng) -> traj dict of [T, B, ...]:
-    ee [3], dist (to the grasp point), grip (the gripper command executed), opening (finger
-    opening after the step, m), success, done, failed; with ``record_obs`` also the images the
-    policy saw and its info (a learned policy's anchor maps and ``plan``, the chunk [30, 17] it
-    is executing)."""
+    ee [3], dist (to the grasp point), yaw_err (the hand's yaw from the expert's grasp yaw, rad,
+    folded to [0, pi/2]), grip (the gripper command executed), opening (finger opening after
+    the step, m), success, done, failed; with ``record_obs`` also the images the policy saw and
+    its info (a learned policy's anchor maps and ``plan``, the chunk [30, 17] it executes)."""
     expert = Expert(env)
 
     def rollout(params, env_keys, scenes, tokens, rng):
@@ -135,6 +135,7 @@ def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False
             prop, ee, _ = jax.vmap(lambda s: env.proprio(s.data))(nst)
             gp, _ = jax.vmap(expert.grasp_pose)(nst)
             rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), grip=act[:, -1],
+                       yaw_err=jax.vmap(expert.yaw_error)(nst),
                        opening=prop[:, 7], success=nst.success, done=nst.done,
                        failed=nst.failed)
             if record_obs:

@@ -154,6 +154,13 @@ def test_post_grasp_plans_closed_form():
                                hold_opening=[0.061, 0.061, 0.061, 0.061, None])
     assert out["held_as_demo"] == dict(grasps=2, plans_lift=0.5, plans_closed=0.5, lifted=0.5)
     assert out["held_otherwise"] == dict(grasps=1, plans_lift=1.0, plans_closed=1.0, lifted=0.0)
+    yaw = np.zeros((t_len, b))
+    yaw[4] = np.radians([10, 30, 80, 0, 0])  # at the grasp step
+    out = mod.post_grasp_plans(grip, opening, plan, z, ended, 5, height,
+                               hold_opening=[0.061] * 4 + [None], yaw_err=yaw)
+    assert np.isclose(out["yaw_error_deg"], 40) and np.isclose(
+        out["held_as_demo"]["yaw_error_deg"], 20) and np.isclose(
+        out["held_otherwise"]["yaw_error_deg"], 80)
     none = mod.post_grasp_plans(grip * 0, opening, plan, z, ended, 5, height,
                                 hold_opening=[None] * 5)
     assert none["grasps"] == 0 and none["plans_lift"] is None

@@ -143,3 +143,14 @@ def test_bad_inputs_raise():
     assert objects.instruction("chocolate_bag") == "pick up the chocolate bag"
     tasks = sc.protocol(["bread"])
     assert len(tasks) == 200 and {t[1] for t in tasks} == set(range(25))
+
+
+def test_tcp_yaw_inverts_topdown_rot_and_yaw_gap_folds():
+    """Closed form: the yaw read back from the expert's own top-down rotation, and the gap of
+    a parallel-jaw grasp folded by pi."""
+    yaws = jnp.asarray([-3.0, -1.2, 0.0, 0.4, 2.9])
+    R = jax.vmap(expert_lib.topdown_rot)(yaws)
+    np.testing.assert_allclose(expert_lib.tcp_yaw(R), yaws, atol=1e-6)
+    gap = jax.vmap(expert_lib.yaw_gap)(jnp.asarray([0.1, np.pi + 0.1, 1.5, -1.5]),
+                                       jnp.zeros(4))
+    np.testing.assert_allclose(gap, [0.1, 0.1, 1.5, 1.5], atol=1e-6)

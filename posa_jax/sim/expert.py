@@ -70,6 +70,17 @@ def _fold(yaw):
     return jnp.mod(yaw + jnp.pi / 2, jnp.pi) - jnp.pi / 2
 
 
+def tcp_yaw(R):
+    """[..., 3, 3] hand rotation -> [...] its yaw, the inverse of ``topdown_rot`` (for a hand
+    pointing down; the closing axis is (-sin yaw, cos yaw, 0))."""
+    return jnp.arctan2(-R[..., 1, 0], -R[..., 0, 0])
+
+
+def yaw_gap(a, b):
+    """[] |a - b| folded to [0, pi/2]: a parallel-jaw grasp is the same turned by pi."""
+    return jnp.abs(_fold(a - b))
+
+
 class Expert:
     """Holds the env (static); ``init`` and ``act`` are pure in their array arguments."""
 
@@ -107,6 +118,11 @@ class Expert:
         yaw = _yaw_of_quat(state.data.xquat[body]) + env.cat["grasp_yaw"][oid]
         gz = jnp.maximum(env.cat["grasp_z"][oid], 0.012)
         return jnp.concatenate([xy, gz[None]]), _fold(yaw)
+
+    def yaw_error(self, state: EnvState):
+        """[] how far the hand's yaw is from the target's grasp yaw (rad, in [0, pi/2])."""
+        R = state.data.site_xmat[self.env.ids.tcp_site].reshape(3, 3)
+        return yaw_gap(tcp_yaw(R), self.grasp_pose(state)[1])
 
     def safe_height(self, state: EnvState):
         """[] TCP height that keeps the pads 3 cm above every active object's top."""
