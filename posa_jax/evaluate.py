@@ -35,7 +35,7 @@ from posa_jax.models import policy as policy_lib
 from posa_jax.provenance import provenance
 from posa_jax.sim import objects, scene as scene_lib
 from posa_jax.sim.env import ACTION_DIM, STATE_DIM, GraspEnv
-from posa_jax.sim.expert import Expert
+from posa_jax.sim.expert import Expert, tcp_yaw, yaw_gap
 from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
 
 REVERSAL_DEADBAND = 0.002  # m per control step
@@ -133,9 +133,10 @@ def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False
             ps, act, info = policy.act(params, ps, st, t, k)
             nst = jax.vmap(env.step)(st, act)
             prop, ee, _ = jax.vmap(lambda s: env.proprio(s.data))(nst)
-            gp, _ = jax.vmap(expert.grasp_pose)(nst)
+            gp, gyaw = jax.vmap(expert.grasp_pose)(nst)
+            hand = nst.data.site_xmat[:, env.ids.tcp_site].reshape(-1, 3, 3)
             rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), grip=act[:, -1],
-                       yaw_err=jax.vmap(expert.yaw_error)(nst),
+                       yaw_err=jax.vmap(yaw_gap)(tcp_yaw(hand), gyaw),
                        opening=prop[:, 7], success=nst.success, done=nst.done,
                        failed=nst.failed)
             if record_obs:

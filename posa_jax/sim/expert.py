@@ -119,11 +119,6 @@ class Expert:
         gz = jnp.maximum(env.cat["grasp_z"][oid], 0.012)
         return jnp.concatenate([xy, gz[None]]), _fold(yaw)
 
-    def yaw_error(self, state: EnvState):
-        """[] how far the hand's yaw is from the target's grasp yaw (rad, in [0, pi/2])."""
-        R = state.data.site_xmat[self.env.ids.tcp_site].reshape(3, 3)
-        return yaw_gap(tcp_yaw(R), self.grasp_pose(state)[1])
-
     def safe_height(self, state: EnvState):
         """[] TCP height that keeps the pads 3 cm above every active object's top."""
         cat, sc = self.env.cat, state.scene
