@@ -195,6 +195,19 @@ def make_rollout(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool =
     One lax.scan over steps, vmap over envs; jit the result. Recorded obs at step t are the
     observation the action at step t was computed from.
     """
+    go_on = make_rollout_from(env, expert, num_steps, with_obs)
+
+    def rollout(env_keys, expert_keys, scenes):
+        return go_on(jax.vmap(env.reset)(env_keys, scenes), expert_keys)
+
+    return rollout
+
+
+def make_rollout_from(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool = True):
+    """The expert taking over given env states: fn(states [B], expert_keys [B,2], phase=None
+    [B] int32) -> (final EnvState, traj) as ``make_rollout``. ``phase`` overrides the phase
+    ``Expert.init`` starts in (APPROACH); e.g. LIFT for a hand already closed on the object
+    (``posa_jax.data.recovery``)."""
     def one_step(carry, _):
         st, est = carry
         obs = jax.vmap(env.observe)(st) if with_obs else {}
@@ -205,10 +218,11 @@ def make_rollout(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool =
                    obj_pos=nst.data.xpos[:, env.ids.obj_body])
         return (nst, est), rec
 
-    def rollout(env_keys, expert_keys, scenes):
-        st = jax.vmap(env.reset)(env_keys, scenes)
-        est = jax.vmap(expert.init)(expert_keys, st)
-        (st, est), traj = jax.lax.scan(one_step, (st, est), None, length=num_steps)
+    def rollout(states, expert_keys, phase=None):
+        est = jax.vmap(expert.init)(expert_keys, states)
+        if phase is not None:
+            est = est.replace(phase=jnp.asarray(phase, jnp.int32))
+        (st, est), traj = jax.lax.scan(one_step, (states, est), None, length=num_steps)
         return st, traj
 
     return rollout
