@@ -11,9 +11,10 @@ the scenes of a split's demos (rebuilt from their metadata, ``generate.demo_scen
 
 - at its first grasp (gripper command closed for 5 steps while the fingers stay more than 1 cm
   apart for the last 3: stopped by the object, as ``experiments/closed_loop_checks.py``
-  counts it). If the hand sits on the grasp point (TCP within ``xy_tol`` in xy and
-  ``yaw_tol`` of the grasp yaw) the expert goes on in LIFT; otherwise it starts over from
-  APPROACH, which opens the hand, rises to the hover point, aligns and grasps again;
+  counts it). The expert first tries to go on in LIFT with the hand closed; if that does not
+  succeed (the object slips or was pinched at an edge) it starts over from APPROACH instead,
+  which opens the hand, rises to the hover point, aligns and grasps again. So a grasp is
+  labelled "lift" exactly when lifting from it works;
 - else at ``timeout`` control steps (no grasp by then), from APPROACH;
 - never if the episode ended before (the policy succeeded, diverged or knocked something).
 
@@ -93,20 +94,15 @@ def make_branch_rollout(env: GraspEnv, policy, timeout: int, hold: float = 0.01)
     return rollout
 
 
-def takeover_phase(env: GraspEnv, states, kind, xy_tol: float = 0.01,
-                   yaw_tol: float = 0.05):
-    """[B] int32 phase the expert starts in at the branch states: LIFT where the policy
-    grasped with the TCP within ``xy_tol`` (m, in xy) of the grasp point and ``yaw_tol``
-    (rad) of the grasp yaw, else APPROACH. Also (xy error [B], yaw error [B])."""
+def grasp_errors(env: GraspEnv, states):
+    """How far the hand is from the expert's grasp: (TCP xy distance to the grasp point [B] m,
+    yaw error [B] rad, folded to [0, pi/2])."""
     expert = expert_lib.Expert(env)
     gp, gyaw = jax.vmap(expert.grasp_pose)(states)
     tcp = states.data.site_xpos[:, env.ids.tcp_site]
     hand = states.data.site_xmat[:, env.ids.tcp_site].reshape(-1, 3, 3)
     xy = jnp.linalg.norm(tcp[:, :2] - gp[:, :2], axis=-1)
-    yaw = jax.vmap(expert_lib.yaw_gap)(expert_lib.tcp_yaw(hand), gyaw)
-    on_point = (kind == GRASP) & (xy < xy_tol) & (yaw < yaw_tol)
-    phase = jnp.where(on_point, expert_lib.LIFT, expert_lib.APPROACH).astype(jnp.int32)
-    return phase, xy, yaw
+    return xy, jax.vmap(expert_lib.yaw_gap)(expert_lib.tcp_yaw(hand), gyaw)
 
 
 def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
@@ -133,34 +129,43 @@ def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
     else:
         branch = jax.jit(make_branch_rollout(env, policy, timeout))
         states, kind, at = branch(params, keys, scenes, tokens, jax.random.PRNGKey(seed))
-    phase, xy, yaw = jax.jit(lambda s, k: takeover_phase(env, s, k))(states, kind)
-    kind, at, phase = (np.asarray(x) for x in (kind, at, phase))
+    xy, yaw = (np.asarray(x) for x in jax.jit(lambda s: grasp_errors(env, s))(states))
+    kind, at = np.asarray(kind), np.asarray(at)
     t_policy = time.time() - t0
     if progress:
         print(f"[recovery] {len(metas)} rollouts to branch in {t_policy:.0f} s: "
               + ", ".join(f"{KIND_NAMES[k]} {int((kind == k).sum())}" for k in KIND_NAMES),
               file=sys.stderr, flush=True)
+    # one batch: every env from APPROACH, then the grasping ones again in LIFT
+    grasped = np.flatnonzero(kind == GRASP)
+    both = jax.tree.map(lambda x: jnp.concatenate([x, x[grasped]]), states)
+    phase = np.concatenate([np.full(len(metas), expert_lib.APPROACH),
+                            np.full(len(grasped), expert_lib.LIFT)]).astype(np.int32)
     ekeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed + 1), i))(
         jnp.arange(len(metas)))
+    ekeys = jnp.concatenate([ekeys, ekeys[grasped]])
     go_on = jax.jit(expert_lib.make_rollout_from(env, expert_lib.Expert(env), steps))
-    _, traj = go_on(states, ekeys, jnp.asarray(phase))
+    _, traj = go_on(both, ekeys, jnp.asarray(phase))
     traj = jax.tree.map(np.asarray, traj)
+    lift_of = {int(b): len(metas) + j for j, b in enumerate(grasped)}
     kept, rows = [], []
     for b, m in enumerate(metas):
         row = dict(object=m["object"], seed=int(m["seed"]), draw=b // len(episodes),
-                   branch=KIND_NAMES[int(kind[b])], policy_steps=int(at[b]),
-                   takeover="lift" if phase[b] == expert_lib.LIFT else "approach",
+                   branch=KIND_NAMES[int(kind[b])], policy_steps=int(at[b]), takeover=None,
                    xy_error_m=float(xy[b]), yaw_error_rad=float(yaw[b]), kept=False)
-        if kind[b] != NONE:
-            ep = generate.episode_from_rollout(traj, b, m["object"], m["condition"],
+        tries = ([(lift_of[b], "lift")] if b in lift_of else []) + [(b, "approach")]
+        for col, how in tries if kind[b] != NONE else []:
+            ep = generate.episode_from_rollout(traj, col, m["object"], m["condition"],
                                                m["seed"], m["grid_cell"])
             if ep is not None:
                 kept.append(ep)
-                row.update(kept=True, steps=int(len(ep["action"])))
+                row.update(kept=True, takeover=how, steps=int(len(ep["action"])))
+                break
         rows.append(row)
+    lifted = sum(r["takeover"] == "lift" for r in rows)
     summary = dict(rollouts=len(metas), draws=draws, timeout=timeout,
                    branches={KIND_NAMES[k]: int((kind == k).sum()) for k in KIND_NAMES},
-                   takeover_lift=int(((kind == GRASP) & (phase == expert_lib.LIFT)).sum()),
+                   takeover_lift=int(lifted),
                    kept=len(kept), kept_steps=int(sum(len(e["action"]) for e in kept)),
                    seconds=time.time() - t0, policy_seconds=t_policy, episodes=rows)
     for name, sel in (("grasp", kind == GRASP), ("timeout", kind == TIMEOUT),
