@@ -76,6 +76,7 @@ def test_branch_kinds_and_takeover(collected):
     assert [r["branch"] for r in rows] == ["grasp", "grasp", "timeout"]
     assert [r["takeover"] for r in rows] == ["approach", "lift", "approach"]
     assert rows[1]["yaw_error_rad"] > 0.15 and rows[0]["yaw_error_rad"] < 0.05
+    assert rows[0]["z_error_m"] > 0.015 and abs(rows[1]["z_error_m"]) < 0.01  # pinched high
     assert rows[2]["policy_steps"] == TIMEOUT and 0 < rows[0]["policy_steps"] < TIMEOUT
     assert summary["branches"] == {"none": 0, "grasp": 2, "timeout": 1, "start": 0}
     assert summary["kept"] == 3 and summary["takeover_lift"] == 1

@@ -96,13 +96,13 @@ def make_branch_rollout(env: GraspEnv, policy, timeout: int, hold: float = 0.01)
 
 def grasp_errors(env: GraspEnv, states):
     """How far the hand is from the expert's grasp: (TCP xy distance to the grasp point [B] m,
-    yaw error [B] rad, folded to [0, pi/2])."""
+    TCP height above it [B] m, yaw error [B] rad, folded to [0, pi/2])."""
     expert = expert_lib.Expert(env)
     gp, gyaw = jax.vmap(expert.grasp_pose)(states)
     tcp = states.data.site_xpos[:, env.ids.tcp_site]
     hand = states.data.site_xmat[:, env.ids.tcp_site].reshape(-1, 3, 3)
     xy = jnp.linalg.norm(tcp[:, :2] - gp[:, :2], axis=-1)
-    return xy, jax.vmap(expert_lib.yaw_gap)(expert_lib.tcp_yaw(hand), gyaw)
+    return xy, tcp[:, 2] - gp[:, 2], jax.vmap(expert_lib.yaw_gap)(expert_lib.tcp_yaw(hand), gyaw)
 
 
 def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
@@ -129,7 +129,7 @@ def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
     else:
         branch = jax.jit(make_branch_rollout(env, policy, timeout))
         states, kind, at = branch(params, keys, scenes, tokens, jax.random.PRNGKey(seed))
-    xy, yaw = (np.asarray(x) for x in jax.jit(lambda s: grasp_errors(env, s))(states))
+    xy, dz, yaw = (np.asarray(x) for x in jax.jit(lambda s: grasp_errors(env, s))(states))
     kind, at = np.asarray(kind), np.asarray(at)
     t_policy = time.time() - t0
     if progress:
@@ -152,7 +152,8 @@ def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
     for b, m in enumerate(metas):
         row = dict(object=m["object"], seed=int(m["seed"]), draw=b // len(episodes),
                    branch=KIND_NAMES[int(kind[b])], policy_steps=int(at[b]), takeover=None,
-                   xy_error_m=float(xy[b]), yaw_error_rad=float(yaw[b]), kept=False)
+                   xy_error_m=float(xy[b]), z_error_m=float(dz[b]),
+                   yaw_error_rad=float(yaw[b]), kept=False)
         tries = ([(lift_of[b], "lift")] if b in lift_of else []) + [(b, "approach")]
         for col, how in tries if kind[b] != NONE else []:
             ep = generate.episode_from_rollout(traj, col, m["object"], m["condition"],
