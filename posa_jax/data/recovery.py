@@ -46,6 +46,7 @@ from posa_jax import evaluate as E
 from posa_jax.data import generate, rlds
 from posa_jax.sim import expert as expert_lib, objects, scene as scene_lib
 from posa_jax.sim.env import GraspEnv
+from posa_jax.tokenizer import make_tokenizer
 
 NONE, GRASP, TIMEOUT, START = 0, 1, 2, 3
 KIND_NAMES = {NONE: "none", GRASP: "grasp", TIMEOUT: "timeout", START: "start"}
@@ -154,8 +155,9 @@ def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
                    branch=KIND_NAMES[int(kind[b])], policy_steps=int(at[b]), takeover=None,
                    xy_error_m=float(xy[b]), z_error_m=float(dz[b]),
                    yaw_error_rad=float(yaw[b]), kept=False)
-        tries = ([(lift_of[b], "lift")] if b in lift_of else []) + [(b, "approach")]
-        for col, how in tries if kind[b] != NONE else []:
+        tries = [] if kind[b] == NONE else (
+            [(lift_of[b], "lift")] if b in lift_of else []) + [(b, "approach")]
+        for col, how in tries:
             ep = generate.episode_from_rollout(traj, col, m["object"], m["condition"],
                                                m["seed"], m["grid_cell"])
             if ep is not None:
@@ -244,10 +246,12 @@ def main(argv=None):
     env = GraspEnv(cfg.sim)
     E.check_env_compatible(cfg, env, a.checkpoint)
     replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
-    pol, params, tok = E.build_learned(cfg, folder, env, replan, E.prefix_of(cfg))
+    if a.control:  # the expert alone: no network to load
+        pol, params, tok = None, None, make_tokenizer(cfg)
+    else:
+        pol, params, tok = E.build_learned(cfg, folder, env, replan, E.prefix_of(cfg))
     demos = [src[i] for i in range(len(src))]
-    kept, summary = collect(env, None if a.control else pol, params, tok, demos, a.draws,
-                            a.timeout, a.seed)
+    kept, summary = collect(env, pol, params, tok, demos, a.draws, a.timeout, a.seed)
     if not kept:
         raise SystemExit("no recovery episode succeeded; nothing written")
     path = write_augmented(demos, [val[i] for i in range(len(val))], kept, out_dir, out_name,
