@@ -134,6 +134,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.name = "posa_sim_grasp"
     c.data.block_episodes = 16     # shuffle block (episodes decoded together)
     c.data.prefetch = 2            # batches built ahead by a host thread
+    c.data.decode_threads = 0      # threads decoding episodes ahead (0: in the batch thread)
 
     c.train = ml_collections.ConfigDict()
     t = c.train

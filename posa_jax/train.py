@@ -75,6 +75,7 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
                           seed=config.seed, shuffle=shuffle,
                           block_episodes=config.data.block_episodes,
                           prefetch=config.data.prefetch, num_shards=jax.process_count(),
+                          decode_threads=config.data.get("decode_threads", 0),
                           shard_index=jax.process_index(),
                           relative=bool(config.model.relative_actions),
                           chunk_steps=bool(config.model.get("chunk_step_stats", False)))
@@ -179,23 +180,29 @@ def train(config, workdir: str, progress: bool = True) -> dict:
         bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
     last_good = start if start else None
     t0, seen, stopped_at = time.time(), 0, None
+    waits = {"data_s": 0.0, "since": t0, "seen": 0}  # the loop's wait for host batches
     history_path = os.path.join(workdir, "train_history.json")
     history = ckpt_lib.read_json(history_path) if start and os.path.exists(history_path) else []
     history = [h for h in history if h["step"] <= start]
     pending = None  # metrics of the previous step, read one step late to keep the device busy
     try:
         for step in range(start, total):
-            batch = shard_batch(next(it), data_sh)
+            tw = time.time()
+            batch = next(it)
+            waits["data_s"] += time.time() - tw
+            batch = shard_batch(batch, data_sh)
             position = loader.state_dict()
             state, metrics = step_fn(state, batch)
             if pending is not None:
-                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
+                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
+                               waits)
             pending = (step, metrics)
             seen += 1
             done = step + 1
             out_of_time = 0 < config.train.max_seconds < time.time() - t0
             if done % config.train.checkpoint_every == 0 or done == total or out_of_time:
-                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
+                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
+                               waits)
                 pending = None
                 ckpts.save(done, state, position, {"step": done, "time": time.time()})
                 last_good = done
@@ -215,7 +222,8 @@ def train(config, workdir: str, progress: bool = True) -> dict:
                           file=sys.stderr)
                     break
         if pending is not None:
-            _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good)
+            _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
+                           waits)
     finally:
         ckpts.wait()
         ckpts.close()
@@ -232,7 +240,8 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     return summary
 
 
-def _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good):
+def _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
+                   waits):
     step, metrics = pending
     loss = float(metrics["loss"])
     if not math.isfinite(loss):
@@ -245,6 +254,10 @@ def _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_g
         m = {k: float(v) for k, v in jax.device_get(metrics).items()}
         rate = seen * gbs / max(time.time() - t0, 1e-9)
         m["samples_per_s"] = rate
+        now = time.time()  # since the last log: steps/s, and the share spent waiting for data
+        m["steps_per_s"] = (seen - waits["seen"]) / max(now - waits["since"], 1e-9)
+        m["data_wait_frac"] = waits["data_s"] / max(now - waits["since"], 1e-9)
+        waits.update(data_s=0.0, since=now, seen=seen)
         scalars.write(step + 1, {f"train/{k}": v for k, v in m.items()})
         history.append(dict(step=step + 1, **m))
         if bar is not None:
