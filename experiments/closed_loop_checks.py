@@ -96,21 +96,27 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
                     else None)))
 
 
-def tcp_height_fn(num_slots: int):
-    """q [N, 7] arm joints -> TCP height [N] (m), by MuJoCo C forward kinematics of the world's
-    arm (the same for every scene)."""
+def tcp_position_fn(num_slots: int):
+    """q [N, 7] arm joints -> TCP position [N, 3] (m), by MuJoCo C forward kinematics of the
+    world's arm (the same for every scene)."""
     model = assets.load_model(int(num_slots))
     data, ids = mujoco.MjData(model), assets.model_ids(model)
 
-    def tcp_height(q):
+    def tcp_position(q):
         out = []
         for row in np.asarray(q, np.float64):
             data.qpos[ids.arm_qpos] = row
             mujoco.mj_kinematics(model, data)
-            out.append(data.site_xpos[ids.tcp_site][2])
-        return np.asarray(out)
+            out.append(data.site_xpos[ids.tcp_site].copy())
+        return np.asarray(out).reshape(-1, 3)
 
-    return tcp_height
+    return tcp_position
+
+
+def tcp_height_fn(num_slots: int):
+    """q [N, 7] arm joints -> TCP height [N] (m): ``tcp_position_fn``'s third coordinate."""
+    position = tcp_position_fn(num_slots)
+    return lambda q: position(q)[:, 2]
 
 
 def demo_hold_opening(ep, settle: int = 5) -> float | None:
@@ -171,6 +177,58 @@ def post_grasp_plans(grip, opening, plan, ee_z, ended, replan: int, tcp_height,
     return out
 
 
+def close_heights(grip, ee_z, plan, replan: int, tcp_height, demos, success=None,
+                  opening=None) -> dict:
+    """Where each episode's first close command came, against its demo's close in the same
+    scene: ``tcp_above_demo_mm``, the TCP height when the command came minus the demo's TCP
+    height at its own close (both observed before that step); ``target_above_demo_mm``, the
+    same for the TCP height of the joint targets that step executed (``tcp_height``); and
+    ``descent_mm_per_step``, the TCP's fall over the 3 steps before the close. A close planned
+    too high shows in both heights; an arm lagging behind its targets in the first alone.
+    grip, ee_z [T, B] (ee_z after each step), plan [T, B, K, 17] (the executed chunk, the
+    action of step t at t % replan), demos: the B demo episodes. Quartiles (25, 50, 75) over
+    the episodes that closed, and with ``success`` [T, B] also over the successful and the
+    failed ones; ``per_close_mm``: [TCP, target, descent] of every close, in episode order,
+    with ``opening`` [T, B] (m) a fourth entry: 1 if the episode grasped (``first_grasp``)."""
+    grip, ee_z, plan = np.asarray(grip) > 0.5, np.asarray(ee_z), np.asarray(plan)
+    rows = []
+    for e, ep in enumerate(demos):
+        demo_grip = np.asarray(ep["action"])[:, -1] > 0.5
+        if not grip[:, e].any() or not demo_grip.any():
+            continue
+        c, d = int(np.argmax(grip[:, e])), int(np.argmax(demo_grip))
+        z_obs = ee_z[c - 1, e] if c else float(np.asarray(ep["ee_pos"])[0, 2])
+        demo_z = float(np.asarray(ep["ee_pos"])[d, 2])
+        target = tcp_height(plan[c, e, c % replan, 9:16][None])[0]
+        demo_target = tcp_height(np.asarray(ep["action"])[d, 9:16][None])[0]
+        fall = (ee_z[c - 4, e] - ee_z[c - 1, e]) / 3 if c >= 4 else float("nan")
+        rows.append(dict(tcp_above_demo_mm=1e3 * (z_obs - demo_z),
+                         target_above_demo_mm=1e3 * (target - demo_z),
+                         demo_target_above_mm=1e3 * (demo_target - demo_z),
+                         descent_mm_per_step=1e3 * fall,
+                         success=None if success is None else bool(np.asarray(success)[-1, e]),
+                         grasped=None if opening is None else
+                         first_grasp(grip[:, e], np.asarray(opening)[:, e]) is not None))
+
+    def quartiles(sel):
+        out = dict(closes=len(sel))
+        for k in ("tcp_above_demo_mm", "target_above_demo_mm", "demo_target_above_mm",
+                  "descent_mm_per_step"):
+            v = np.asarray([r[k] for r in sel], float)
+            v = v[np.isfinite(v)]
+            out[k] = [float(x) for x in np.percentile(v, [25, 50, 75])] if len(v) else None
+        return out
+
+    out = quartiles(rows)
+    keys = ("tcp_above_demo_mm", "target_above_demo_mm", "descent_mm_per_step")
+    out["per_close_mm"] = [[round(float(r[k]), 1) for k in keys]
+                           + ([] if r["grasped"] is None else [int(r["grasped"])]) for r in rows]
+    if success is not None:
+        out["successful"] = quartiles([r for r in rows if r["success"]])
+        out["failed"] = quartiles([r for r in rows if not r["success"]])
+    return out
+
+
 def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> dict:
     """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
     ``demo_trials``, each scene ``draws`` times in one batch (another flow noise each). With
@@ -180,7 +238,8 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
     image the policy saw and the demo's (0, or a level of float rounding at another batch size,
     when the scenes were rebuilt right; another seed: ~200), and ``post_grasp``
     (``post_grasp_plans``: did the chunk planned after each grasp lift, split by whether the
-    object is held as the demo held it)."""
+    object is held as the demo held it) and ``close_height`` (``close_heights``: how high the
+    first close came, against the demo's)."""
     sc, keys, names = trials[:3]
     if draws > 1:
         sc, keys = (jax.tree.map(lambda x: jnp.concatenate([x] * draws), v) for v in (sc, keys))
@@ -211,4 +270,7 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
                 traj["grip"], traj["opening"], traj["plan"], ee[..., 2], m["steps_run"],
                 int(pol.k), tcp_height_fn(env.cfg.num_slots), float(env.cfg.lift_height),
                 [demo_hold_opening(ep) for ep in demos], yaw_err=traj.get("yaw_err"))
+            out["close_height"] = close_heights(
+                traj["grip"], ee[..., 2], traj["plan"], int(pol.k),
+                tcp_height_fn(env.cfg.num_slots), demos, traj["success"], traj["opening"])
     return out

@@ -3,30 +3,32 @@
     python experiments/diagnose_policy.py --checkpoint runs/grasp --data-dir runs/data \
         [--split val] [--episodes 5] [--scenes 4] [--out experiments/results/diagnose.json]
 
-Offline, for frames t = 0, 15, 30, ... of the first ``--episodes`` episodes of a split: the
-sampled 30-step chunk against the demo's actions (mean |error| of the joint targets, rad, with
+Offline, for frames t = 0, 15, 30, ... of the first ``--episodes`` episodes of a split: the sampled
+30-step chunk against the demo's actions (mean |error| of the joint targets, rad, with
 ``--samples`` noise draws), the spread between draws, and the step-to-step change of the joint
-targets inside the chunk against the demo's own (jitter). Closed loop, on ``--scenes`` basic
-evaluation scenes per trained object: end-effector travel per control step (median over the
-episode) and the closest approach to the grasp point. The same numbers for the scripted expert
-are the reference. ``--demo-scenes`` also rolls out in the split's own scenes, rebuilt from the
-demos' metadata (with ``--split train``: can it redo what it was trained on?), and says how far
-the end effector strays from the demo's path (and checks that the first image matches).
-Anchor maps on the same demo frames (``anchors``): for the task and the end-effector map, how
-far the predicted map's peak lies from the supervised target's peak (in patches), how often it
-is within 1.5 patches, the map's value at the target peak against its mean, and the mean of
-the combined map that multiplies the DINOv2 tokens (near 0: the flow transformer sees almost
-no visual features). Whether the chunk reads the cameras at all
-(``image_dependence``): the same frame's chunk with another episode's images; whether the first
-chunk of an episode beats the mean of the other episodes' first chunks (``start_chunk``: at t = 0
-only the cameras tell the episodes apart). The gripper: offline, how many steps late each
-chunk puts the close command near the demo's (``gripper_timing``); closed loop, how many
-episodes close, grasp (fingers stopped by the object) and open again after grasping, and
-whether those reopenings come with a new chunk (``gripper``). Writes JSON (with provenance).
-The closed-loop functions live in ``closed_loop_checks.py``; ``--prefix-steps`` /
-``--prefix-schedule`` set the policy's chunk inpainting (``policies.LearnedPolicy``) and
-``--draws`` rolls each scene out with several flow-noise draws; ``--closed-loop-only`` skips
-the checks on demo frames (to compare such settings on one checkpoint).
+targets inside the chunk against the demo's own (jitter); ``task_space``: how far the chunk's
+end-effector channel and the TCP of its joint targets land from the demo's (mm). Closed loop, on
+``--scenes`` basic evaluation scenes per trained object: end-effector travel per control step
+(median over the episode) and the closest approach to the grasp point. The same numbers for the
+scripted expert are the reference. ``--demo-scenes`` also rolls out in the split's own scenes,
+rebuilt from the demos' metadata (with ``--split train``: can it redo what it was trained on?), and
+says how far the end effector strays from the demo's path (and checks that the first image
+matches). Anchor maps on the same demo frames (``anchors``): for the task and the end-effector map,
+how far the predicted map's peak lies from the supervised target's peak (in patches), how often it
+is within 1.5 patches, the map's value at the target peak against its mean, and the mean of the
+combined map that multiplies the DINOv2 tokens (near 0: the flow transformer sees almost no visual
+features). Whether the chunk reads the cameras at all (``image_dependence``): the same frame's
+chunk with another episode's images; whether the first chunk of an episode beats the mean of the
+other episodes' first chunks (``start_chunk``: at t = 0 only the cameras tell the episodes apart).
+The gripper: offline, how many steps late each chunk puts the close command near the demo's
+(``gripper_timing``); closed loop, how many episodes close, grasp (fingers stopped by the object)
+and open again after grasping, and whether those reopenings come with a new chunk (``gripper``),
+and in the demos' scenes how high the first close came against the demo's (``close_height``).
+Writes JSON (with provenance). The closed-loop functions live in ``closed_loop_checks.py``;
+``--prefix-steps`` / ``--prefix-schedule`` set the policy's chunk inpainting
+(``policies.LearnedPolicy``) and ``--draws`` rolls each scene out with several flow-noise draws;
+``--closed-loop-only`` skips the checks on demo frames (to compare such settings on one
+checkpoint).
 """
 
 from __future__ import annotations
@@ -56,8 +58,9 @@ from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from closed_loop_checks import (closed_loop, demo_hold_opening, demo_trials,  # noqa: E402,F401
-                                gripper_events, post_grasp_plans, tcp_height_fn)
+from closed_loop_checks import (close_heights, closed_loop,  # noqa: E402,F401
+                                demo_hold_opening, demo_trials, gripper_events,
+                                post_grasp_plans, tcp_height_fn, tcp_position_fn)
 
 JOINTS = slice(9, 16)  # joint targets in the 17-D action
 
@@ -99,6 +102,35 @@ def offline(fn, tok, episodes, samples: int) -> dict:
                 spread_between_draws_rad=float(np.mean(spread)),
                 joint_change_per_step_rad=float(np.mean(jit)),
                 demo_joint_change_per_step_rad=float(np.mean(demo_jit)))
+
+
+def task_space(fn, tok, episodes, samples: int, tcp_position) -> dict:
+    """How well the chunks place the TCP, read two ways, on demo frames t = 0, 15, ...: the
+    chunk's end-effector position channel (action[0:3]) against the demo's, and the TCP of its
+    joint targets (what the sim executes; ``tcp_position``: joints [N, 7] -> [N, 3]) against
+    the TCP of the demo's joint targets. Mean |error| over the 30 steps and ``samples`` draws,
+    mm, as a 3-D distance and in height alone; ``demo_channel_vs_joints_mm``: the demo's own
+    channel against its joint targets' TCP (the expert's inverse kinematics). A channel error
+    well below the joint one means executing the channel would place the hand better."""
+    chan, fk, chan_z, fk_z, demo_gap = [], [], [], [], []
+    for ep in episodes:
+        tokens = jnp.asarray(tok([ep["language_instruction"]]))
+        for t in range(0, len(ep["action"]) - 29, 15):
+            demo = np.asarray(ep["action"][t:t + 30], np.float64)
+            demo_fk = tcp_position(demo[:, JOINTS])
+            demo_gap.append(np.linalg.norm(demo[:, :3] - demo_fk, axis=-1).mean())
+            for i in range(samples):
+                draw = np.asarray(fn(frame_obs(ep, t), tokens, jax.random.PRNGKey(i))[0])[0]
+                d_chan = draw[:, :3] - demo[:, :3]
+                d_fk = tcp_position(draw[:, JOINTS]) - demo_fk
+                chan.append(np.linalg.norm(d_chan, axis=-1).mean())
+                fk.append(np.linalg.norm(d_fk, axis=-1).mean())
+                chan_z.append(np.abs(d_chan[:, 2]).mean())
+                fk_z.append(np.abs(d_fk[:, 2]).mean())
+    mm = lambda v: 1e3 * float(np.mean(v))  # noqa: E731
+    return dict(frames=len(demo_gap), channel_error_mm=mm(chan), joints_error_mm=mm(fk),
+                channel_height_error_mm=mm(chan_z), joints_height_error_mm=mm(fk_z),
+                demo_channel_vs_joints_mm=mm(demo_gap))
 
 
 def image_dependence(fn, tok, episodes) -> dict:
@@ -276,6 +308,8 @@ def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int)
     out = {}
     for name, run in (
             ("offline", lambda: offline(fn, tok, eps, samples)),
+            ("task_space", lambda: task_space(fn, tok, eps, samples,
+                                              tcp_position_fn(env.cfg.num_slots))),
             ("anchors", lambda: anchor_quality(pol, fn, tok, eps, cfg.model.refine)),
             ("image_dependence", lambda: image_dependence(fn, tok, eps)),
             ("gripper_timing", lambda: gripper_timing(

@@ -167,6 +167,51 @@ def test_post_grasp_plans_closed_form():
     assert none["held_as_demo"]["grasps"] == 0
 
 
+def test_close_heights_closed_form():
+    """Episode 0 commands its close at step 6, its TCP 5 cm up after falling 1 cm a step, the
+    joint targets of that step at 3 cm (a stand-in height function: the first joint target);
+    its demo closed at step 3 with the TCP at 2 cm and targets at 2.5 cm. Episode 1 never
+    closes; episode 2 closes and succeeds, exactly at its demo's height."""
+    mod = load_module()
+    t_len, b, k = 10, 3, 5
+    grip = np.zeros((t_len, b))
+    grip[6:, 0] = 1
+    grip[2:, 2] = 1
+    z = np.tile((0.10 - 0.01 * np.arange(t_len, dtype=np.float32))[:, None], (1, b))
+    plan = np.zeros((t_len, b, k, 17))
+    plan[6, 0, 1, 9] = 0.03
+    plan[2, 2, 2, 9] = 0.09
+    act = np.zeros((8, 17))
+    act[3:, -1] = 1
+    act[3, 9] = 0.025
+    ee = np.zeros((8, 3))
+    ee[3, 2] = 0.02
+    demo2 = dict(action=act.copy(), ee_pos=ee.copy())
+    demo2["ee_pos"][3, 2] = 0.09  # z[1]: the TCP when episode 2's command came
+    demo2["action"][3, 9] = 0.09
+    success = np.zeros((t_len, b), bool)
+    success[-1, 2] = True
+    height = lambda q: np.asarray(q)[:, 0]  # noqa: E731
+    demos = [dict(action=act, ee_pos=ee)] * 2 + [demo2]
+    out = mod.close_heights(grip, z, plan, k, height, demos, success)
+    assert out["closes"] == 2 and out["successful"]["closes"] == 1
+    f = out["failed"]
+    assert f["closes"] == 1 and np.allclose(f["tcp_above_demo_mm"], 30)
+    assert np.allclose(f["target_above_demo_mm"], 10) and np.allclose(f["demo_target_above_mm"], 5)
+    assert np.allclose(f["descent_mm_per_step"], 10)
+    s = out["successful"]
+    assert np.allclose(s["tcp_above_demo_mm"], 0) and np.allclose(s["target_above_demo_mm"], 0)
+    assert s["descent_mm_per_step"] is None  # closed at step 2: no 3 steps before it
+    assert np.allclose(out["tcp_above_demo_mm"], [7.5, 15, 22.5])  # quartiles of 0 and 30
+    json.dumps(out)  # float32 heights come out as plain floats
+    first, second = out["per_close_mm"]
+    assert first == [30.0, 10.0, 10.0] and second[:2] == [0.0, 0.0] and np.isnan(second[2])
+    opening = np.full((t_len, b), 0.001)
+    opening[:, 2] = 0.05  # episode 2's fingers stop on the object: a grasp
+    rows = mod.close_heights(grip, z, plan, k, height, demos, success, opening)["per_close_mm"]
+    assert [r[3] for r in rows] == [0, 1]
+
+
 def test_tcp_height_and_demo_hold_opening():
     """The FK height function against MuJoCo C at the home pose; a demo's hold opening is the
     median opening once its close has settled."""
@@ -205,6 +250,9 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     off = res["offline"]
     assert off["frames"] >= 1 and off["joint_error_rad"] > 0 and off["spread_between_draws_rad"] > 0
     assert off["demo_joint_change_per_step_rad"] >= 0
+    task = res["task_space"]
+    assert task["frames"] == off["frames"] and task["joints_error_mm"] > 0
+    assert task["channel_error_mm"] >= task["channel_height_error_mm"] >= 0
     loop = res["demo_scenes_closed_loop"]
     assert loop["episodes"] == 2 and 0 <= loop["success_rate"] <= 1
     assert loop["median_ee_travel_per_step_m"] >= 0 and loop["mean_path_length_m"] >= 0
@@ -212,6 +260,7 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
         "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
     assert 0 <= loop["gripper"]["closed_episodes"] <= 1
     assert set(loop["post_grasp"]) >= {"grasps", "held_as_demo", "held_otherwise"}
+    assert set(loop["close_height"]) >= {"closes", "tcp_above_demo_mm", "successful", "failed"}
     assert set(res["gripper_timing"]) == {"close_step_late_by", "starts_closed_after_close",
                                           "planned_rise_after_close_m",
                                           "demo_rise_after_close_m"}
