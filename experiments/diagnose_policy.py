@@ -349,11 +349,17 @@ def main(argv=None):
     ap.add_argument("--expert-draws", type=int, default=0,
                     help="start_chunk's floor: the expert's first chunks in the demos' scenes "
                          "with this many other expert keys (0: none)")
+    ap.add_argument("--flow-steps", type=int, default=0,
+                    help="Euler steps of the flow sampler (0: the checkpoint's "
+                         "config.loss.flow_steps)")
     ap.add_argument("--closed-loop-only", action="store_true",
                     help="skip the offline checks on demo frames (e.g. to compare closed-loop "
                          "settings of one checkpoint)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    if a.flow_steps < 0:
+        ap.error(f"--flow-steps={a.flow_steps}: give a positive number of Euler steps, or 0 "
+                 f"for the checkpoint's")
     cfg, folder = E.load_checkpoint(a.checkpoint)
     if "sim" in cfg:
         sc = cfg.sim
@@ -366,6 +372,7 @@ def main(argv=None):
     prefix = (steps if a.prefix_steps is None else a.prefix_steps,
               a.prefix_schedule or schedule)
     pol, params, tok = E.build_learned(cfg, folder, env, replan, prefix)
+    pol.flow_steps = a.flow_steps or None
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
     targets = tuple(cfg.get("eval", {}).get("objects", ())) or None
@@ -373,7 +380,8 @@ def main(argv=None):
     out = dict(provenance(), checkpoint=os.path.basename(os.path.normpath(a.checkpoint)),
                relative_actions=bool(cfg.model.get("relative_actions", False)),
                train_steps=int(cfg.train.num_steps), split=a.split, replan_every=replan,
-               prefix_steps=pol.prefix, prefix_schedule=pol.schedule, draws=a.draws)
+               prefix_steps=pol.prefix, prefix_schedule=pol.schedule, draws=a.draws,
+               flow_steps=a.flow_steps or int(cfg.loss.flow_steps))
     if not a.closed_loop_only:
         out.update(offline_checks(env, fn, pol, cfg, tok, eps, a.samples, a.expert_draws))
     if a.scenes > 0:

@@ -243,8 +243,9 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     # evaluation scenes take the same closed_loop function
     mod.main(["--checkpoint", tiny_checkpoint, "--data-dir", str(data), "--split", "train",
               "--episodes", "1", "--samples", "2", "--scenes", "0", "--demo-scenes",
-              "--prefix-steps", "10", "--draws", "2", "--out", str(out)])
+              "--prefix-steps", "10", "--draws", "2", "--flow-steps", "4", "--out", str(out)])
     res = json.loads(out.read_text())
+    assert res["flow_steps"] == 4
     # the closed loop inpainted 10 steps of each previous chunk, two noise draws of the scene
     assert res["prefix_steps"] == 10 and res["prefix_schedule"] == "exp"
     off = res["offline"]
@@ -273,6 +274,13 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert anc["end"]["pairs"] >= 1 and 0 <= anc["end"]["hit_rate"] <= 1
     assert res["image_dependence"]["frames"] == 0  # one episode: no pair to swap
     assert res["start_chunk"] == {"episodes": 1}   # nor another episode to average
+
+
+def test_diagnose_policy_rejects_negative_flow_steps(capsys):
+    with pytest.raises(SystemExit):
+        load_module().main(["--checkpoint", "nowhere", "--data-dir", "nowhere",
+                            "--flow-steps", "-1"])
+    assert "--flow-steps=-1" in capsys.readouterr().err
 
 
 def test_prefix_weights_closed_form():
