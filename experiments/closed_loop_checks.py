@@ -212,15 +212,14 @@ def close_heights(grip, ee_z, plan, replan: int, tcp_height, demos, success=None
 
     def quartiles(sel):
         out = dict(closes=len(sel))
-        for k in ("tcp_above_demo_mm", "target_above_demo_mm", "demo_target_above_mm",
-                  "descent_mm_per_step"):
+        for k in keys + ("demo_target_above_mm",):
             v = np.asarray([r[k] for r in sel], float)
             v = v[np.isfinite(v)]
             out[k] = [float(x) for x in np.percentile(v, [25, 50, 75])] if len(v) else None
         return out
 
-    out = quartiles(rows)
     keys = ("tcp_above_demo_mm", "target_above_demo_mm", "descent_mm_per_step")
+    out = quartiles(rows)
     out["per_close_mm"] = [[round(float(r[k]), 1) for k in keys]
                            + ([] if r["grasped"] is None else [int(r["grasped"])]) for r in rows]
     if success is not None:

@@ -85,48 +85,56 @@ def joint_motion(chunk, ep, t: int) -> np.ndarray:
                                    np.asarray(ep["state"][t], np.float32))[:, JOINTS]
 
 
-def offline(fn, tok, episodes, samples: int) -> dict:
-    err, spread, jit, demo_jit = [], [], [], []
+def demo_frame_draws(fn, tok, episodes, samples: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(demo actions [30, 17], sampled chunks [samples, 30, 17]) at frames t = 0, 15, ... of
+    each episode (full 30-step demo chunks; draw i with key i), shared by ``offline`` and
+    ``task_space``."""
+    out = []
     for ep in episodes:
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
-        for t in range(0, len(ep["action"]) - 29, 15):  # full 30-step demo chunks
+        for t in range(0, len(ep["action"]) - 29, 15):
             obs = frame_obs(ep, t)
-            demo = np.asarray(ep["action"][t:t + 30])[:, JOINTS]
-            draws = np.stack([np.asarray(fn(obs, tokens, jax.random.PRNGKey(i))[0])[0][:, JOINTS]
+            draws = np.stack([np.asarray(fn(obs, tokens, jax.random.PRNGKey(i))[0])[0]
                               for i in range(samples)])
-            err.append(np.abs(draws - demo).mean())
-            spread.append(draws.std(0).mean())
-            jit.append(np.abs(np.diff(draws, axis=1)).mean())
-            demo_jit.append(np.abs(np.diff(demo, axis=0)).mean())
+            out.append((np.asarray(ep["action"][t:t + 30]), draws))
+    return out
+
+
+def offline(frames) -> dict:
+    """Joint-target error, spread and jitter of ``demo_frame_draws``'s chunks (rad)."""
+    err, spread, jit, demo_jit = [], [], [], []
+    for demo, draws in frames:
+        demo, draws = demo[:, JOINTS], draws[..., JOINTS]
+        err.append(np.abs(draws - demo).mean())
+        spread.append(draws.std(0).mean())
+        jit.append(np.abs(np.diff(draws, axis=1)).mean())
+        demo_jit.append(np.abs(np.diff(demo, axis=0)).mean())
     return dict(frames=len(err), joint_error_rad=float(np.mean(err)),
                 spread_between_draws_rad=float(np.mean(spread)),
                 joint_change_per_step_rad=float(np.mean(jit)),
                 demo_joint_change_per_step_rad=float(np.mean(demo_jit)))
 
 
-def task_space(fn, tok, episodes, samples: int, tcp_position) -> dict:
-    """How well the chunks place the TCP, read two ways, on demo frames t = 0, 15, ...: the
-    chunk's end-effector position channel (action[0:3]) against the demo's, and the TCP of its
-    joint targets (what the sim executes; ``tcp_position``: joints [N, 7] -> [N, 3]) against
-    the TCP of the demo's joint targets. Mean |error| over the 30 steps and ``samples`` draws,
-    mm, as a 3-D distance and in height alone; ``demo_channel_vs_joints_mm``: the demo's own
-    channel against its joint targets' TCP (the expert's inverse kinematics). A channel error
-    well below the joint one means executing the channel would place the hand better."""
+def task_space(frames, tcp_position) -> dict:
+    """How well the chunks of ``demo_frame_draws`` place the TCP, read two ways: the chunk's
+    end-effector position channel (action[0:3]) against the demo's, and the TCP of its joint
+    targets (what the sim executes; ``tcp_position``: joints [N, 7] -> [N, 3]) against the TCP
+    of the demo's joint targets. Mean |error| over the 30 steps and the draws, mm, as a 3-D
+    distance and in height alone; ``demo_channel_vs_joints_mm``: the demo's own channel
+    against its joint targets' TCP (the expert's inverse kinematics). A channel error well
+    below the joint one means executing the channel would place the hand better."""
     chan, fk, chan_z, fk_z, demo_gap = [], [], [], [], []
-    for ep in episodes:
-        tokens = jnp.asarray(tok([ep["language_instruction"]]))
-        for t in range(0, len(ep["action"]) - 29, 15):
-            demo = np.asarray(ep["action"][t:t + 30], np.float64)
-            demo_fk = tcp_position(demo[:, JOINTS])
-            demo_gap.append(np.linalg.norm(demo[:, :3] - demo_fk, axis=-1).mean())
-            for i in range(samples):
-                draw = np.asarray(fn(frame_obs(ep, t), tokens, jax.random.PRNGKey(i))[0])[0]
-                d_chan = draw[:, :3] - demo[:, :3]
-                d_fk = tcp_position(draw[:, JOINTS]) - demo_fk
-                chan.append(np.linalg.norm(d_chan, axis=-1).mean())
-                fk.append(np.linalg.norm(d_fk, axis=-1).mean())
-                chan_z.append(np.abs(d_chan[:, 2]).mean())
-                fk_z.append(np.abs(d_fk[:, 2]).mean())
+    for demo, draws in frames:
+        demo = demo.astype(np.float64)
+        demo_fk = tcp_position(demo[:, JOINTS])
+        demo_gap.append(np.linalg.norm(demo[:, :3] - demo_fk, axis=-1).mean())
+        for draw in draws:
+            d_chan = draw[:, :3] - demo[:, :3]
+            d_fk = tcp_position(draw[:, JOINTS]) - demo_fk
+            chan.append(np.linalg.norm(d_chan, axis=-1).mean())
+            fk.append(np.linalg.norm(d_fk, axis=-1).mean())
+            chan_z.append(np.abs(d_chan[:, 2]).mean())
+            fk_z.append(np.abs(d_fk[:, 2]).mean())
     mm = lambda v: 1e3 * float(np.mean(v))  # noqa: E731
     return dict(frames=len(demo_gap), channel_error_mm=mm(chan), joints_error_mm=mm(fk),
                 channel_height_error_mm=mm(chan_z), joints_height_error_mm=mm(fk_z),
@@ -305,11 +313,10 @@ def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16),
 
 def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int) -> dict:
     """The checks on demo frames (module docstring), printed as they finish."""
-    out = {}
+    out, frames = {}, demo_frame_draws(fn, tok, eps, samples)
     for name, run in (
-            ("offline", lambda: offline(fn, tok, eps, samples)),
-            ("task_space", lambda: task_space(fn, tok, eps, samples,
-                                              tcp_position_fn(env.cfg.num_slots))),
+            ("offline", lambda: offline(frames)),
+            ("task_space", lambda: task_space(frames, tcp_position_fn(env.cfg.num_slots))),
             ("anchors", lambda: anchor_quality(pol, fn, tok, eps, cfg.model.refine)),
             ("image_dependence", lambda: image_dependence(fn, tok, eps)),
             ("gripper_timing", lambda: gripper_timing(
