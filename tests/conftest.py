@@ -29,8 +29,10 @@ def tiny_checkpoint(tmp_path_factory):
     """A tiny-config run trained for 2 steps on 4 synthetic 32 px episodes (32 px matches the
     simulator at image_size=32), with relative action chunks (as in the GPU configs) so the
     loader, the statistics and ``LearnedPolicy`` run that path end to end; its dataset is
-    ``<run>/../data``."""
+    ``<run>/../data``. Its world (``config.sim``) has one object slot, the target alone, so the
+    MJX programs its users compile (diagnose's closed loop, the notebook) are the smaller ones."""
     from posa_jax.data import rlds
+    from posa_jax.sim.defaults import sim_config
     from posa_jax.train import train
     from tests.synthetic import make_episodes
     from tests.test_policy import load_config
@@ -41,6 +43,8 @@ def tiny_checkpoint(tmp_path_factory):
     cfg.data.dir = str(data)
     cfg.data.prefetch = 0
     cfg.model.relative_actions = True
+    cfg.sim = sim_config()
+    cfg.sim.image_size, cfg.sim.num_slots = 32, 1
     cfg.train.batch_size = 4
     cfg.train.num_steps = 2
     cfg.train.log_every = 1

@@ -20,8 +20,10 @@ TRIALS = 4  # episodes per training object
 
 @pytest.fixture(scope="module")
 def env():
+    """32 px, one object slot (the target alone): the smallest rollouts to compile and run; the
+    harness is the same at any number of slots."""
     cfg = sim_config()
-    cfg.image_size = 32
+    cfg.image_size, cfg.num_slots = 32, 1
     return GraspEnv(cfg)
 
 
@@ -115,7 +117,8 @@ def test_task_stage_table_through_the_cli(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-m", "posa_jax.evaluate", "--config",
                            "configs/quickstart.py", "--checkpoint", "random", "--tasks",
-                           "place_side", "--trials", "2", "--output", str(out)],
+                           "place_side", "--trials", "2", "--output", str(out),
+                           "--config.sim.num_slots=1"],  # place_side's one object: smallest
                           cwd=root, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())

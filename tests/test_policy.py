@@ -115,16 +115,22 @@ def test_no_end_branch_has_one_query(tiny):
 
 
 def test_freeze_keeps_module_fixed(tiny):
-    config, model, params, batch = tiny
+    """Freezing lives in the optimizer alone (the train step applies whatever it returns), so
+    two of its updates on gradients of ones, the first at the warm-up's lr of 0, show it."""
+    import optax
+    config, _, params, _ = tiny
     cfg = config.copy_and_resolve_references()
     cfg.optim.freeze = "dino,text"
     tx = make_optimizer(cfg.optim, params)
-    state = init_train_state(params, tx, jax.random.key(0))
-    step = jax.jit(make_train_step(model, cfg, tx))
-    new, _ = step(step(state, batch)[0], batch)  # two steps: the warm-up lr is 0 at step 0
-    same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), params["dino"], new.params["dino"])
-    assert all(jax.tree.leaves(same))
-    assert tree_abs_max(jax.tree.map(jnp.subtract, params["flow"], new.params["flow"])) > 0
+    grads = jax.tree.map(jnp.ones_like, params)
+    new, opt_state = params, tx.init(params)
+    for _ in range(2):
+        updates, opt_state = tx.update(grads, opt_state, new)
+        new = optax.apply_updates(new, updates)
+    for name in ("dino", "text"):
+        same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), params[name], new[name])
+        assert all(jax.tree.leaves(same)), name
+    assert tree_abs_max(jax.tree.map(jnp.subtract, params["flow"], new["flow"])) > 0
     cfg.optim.freeze = "dinov2"
     with pytest.raises(ValueError, match="dinov2"):
         make_optimizer(cfg.optim, params)
@@ -202,21 +208,19 @@ def test_bad_inputs_name_the_field(tiny):
 
 
 def test_paper_config_policy_call_cpu():
-    """The paper configuration (CLIP-B/16 + DINOv2-B/14 at 224 px) builds and runs at batch 1
-    with random weights; shapes only."""
+    """The paper configuration (CLIP-B/16 + DINOv2-B/14 at 224 px) builds and its batch-1 call
+    traces end to end with the expected shapes (``jax.eval_shape``: nothing is compiled; the
+    call itself is compiled, run and timed on the GPU by experiments/bench_policy.py)."""
     config = load_config("paper")
     validate_config(config)
     model = P.build_policy(config, [49406, 15, 49407])
-    # Shapes from the module, values from numpy: skips compiling the 245M-parameter init.
     shapes = jax.eval_shape(lambda r: P.init_params(model, r), jax.random.key(0))
-    rng = np.random.default_rng(0)
-    params = jax.tree.map(lambda s: jnp.asarray(
-        rng.standard_normal(s.shape, np.float32) * 0.02 + (1.0 if s.ndim == 1 else 0.0)), shapes)
-    n = sum(x.size for x in jax.tree.leaves(params))
+    n = sum(x.size for x in jax.tree.leaves(shapes))
     assert 200e6 < n < 280e6, n  # CLIP-B/16 (150M) + DINOv2-B (86M) + heads
-    obs = dict(images=jnp.zeros((1, 2, 224, 224, 3), jnp.uint8),
-               tokens=jnp.zeros((1, 77), jnp.int32).at[0, :3].set(jnp.array([49406, 320, 49407])),
-               state=jnp.zeros((1, 17)))
-    acts = jax.jit(lambda p, o: P.sample_actions(model, p, o, jax.random.key(1)))(params, obs)
-    assert acts.shape == (1, 30, 17) and bool(jnp.isfinite(acts).all())
+    obs = dict(images=jax.ShapeDtypeStruct((1, 2, 224, 224, 3), jnp.uint8),
+               tokens=jax.ShapeDtypeStruct((1, 77), jnp.int32),
+               state=jax.ShapeDtypeStruct((1, 17), jnp.float32))
+    acts = jax.eval_shape(lambda p, o: P.sample_actions(model, p, o, jax.random.key(1)),
+                          shapes, obs)
+    assert acts.shape == (1, 30, 17) and acts.dtype == jnp.float32
     assert model.clip_grid == (14, 14) and model.visual_grid == (16, 16)

@@ -146,7 +146,7 @@ def test_stage_table_from_fake_traj():
 @pytest.fixture(scope="module")
 def box_rollout():
     cfg = defaults.sim_config()
-    cfg.render = False
+    cfg.render, cfg.num_slots = False, 3  # the object, the box and its lid: no parked slots
     env = TaskEnv(cfg, "box_long")
     trials = task_eval.make_trials(env, 2, split="all")
     fn = jax.jit(task_eval.expert_rollout(env, int(env.cfg.episode_length)))
