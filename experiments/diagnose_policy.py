@@ -54,7 +54,6 @@ from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim import expert as expert_lib  # noqa: E402
-from posa_jax.sim.defaults import sim_config  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -368,12 +367,7 @@ def main(argv=None):
         ap.error(f"--flow-steps={a.flow_steps}: give a positive number of Euler steps, or 0 "
                  f"for the checkpoint's")
     cfg, folder = E.load_checkpoint(a.checkpoint)
-    if "sim" in cfg:
-        sc = cfg.sim
-    else:  # a config without a sim section: the defaults at the model's image size
-        sc = sim_config()
-        sc.image_size = int(cfg.model.image_size)
-    env = GraspEnv(sc)
+    env = GraspEnv(E.sim_of(cfg))
     replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
     steps, schedule = E.prefix_of(cfg)
     prefix = (steps if a.prefix_steps is None else a.prefix_steps,

@@ -34,6 +34,7 @@ from posa_jax import compile_cache, policies
 from posa_jax.models import policy as policy_lib
 from posa_jax.provenance import provenance
 from posa_jax.sim import objects, scene as scene_lib
+from posa_jax.sim.defaults import sim_config
 from posa_jax.sim.env import ACTION_DIM, STATE_DIM, GraspEnv
 from posa_jax.sim.expert import Expert, tcp_yaw, yaw_gap
 from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
@@ -81,6 +82,16 @@ def load_checkpoint(path: str):
         raise FileNotFoundError(f"{path} is not a trained run: no config.json in {folder}")
     config = ml_collections.ConfigDict(ckpt_lib.read_json(os.path.join(folder, "config.json")))
     return config, folder
+
+
+def sim_of(config) -> ml_collections.ConfigDict:
+    """The world a checkpoint's ``config`` was trained in: its ``sim`` section, or, for a
+    config without one (``configs/tiny.py``), the defaults at the model's image size."""
+    if "sim" in config:
+        return config.sim
+    sim = sim_config()
+    sim.image_size = int(config.model.image_size)
+    return sim
 
 
 def check_env_compatible(config, env: GraspEnv, path: str) -> None:
