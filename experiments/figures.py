@@ -77,30 +77,14 @@ def cross_attention(model, params, inputs: dict, rng, steps: int) -> np.ndarray:
     return acc / steps
 
 
-SIM_KEYS = ("episode_length", "substeps", "num_slots", "disk_radius", "lift_height",
-            "hold_steps", "hold_speed", "distractor_tol")  # world knobs a run may have changed
-
-
-def env_for(config):
-    """The grasp env of a checkpoint's config (its ``sim`` section, else the defaults at the
-    model's image size)."""
-    from posa_jax.sim.defaults import sim_config
-    from posa_jax.sim.env import GraspEnv
-    sc = sim_config()
-    for k in SIM_KEYS:
-        if "sim" in config and k in config.sim:
-            sc[k] = type(sc[k])(config.sim[k])
-    sc.image_size = int(config.model.image_size)
-    return GraspEnv(sc)
-
-
 def attention_panel(ckpt: str, condition: str = "basic", seed: int = 0) -> dict:
     """Everything one row pair of Figure 3 needs for one checkpoint."""
     from posa_jax import evaluate, policies
     from posa_jax.data import stats as stats_lib
     from posa_jax.sim import objects
+    from posa_jax.sim.env import GraspEnv
     config, folder = evaluate.load_checkpoint(ckpt)
-    env = env_for(config)
+    env = GraspEnv(evaluate.sim_of(config))
     pol, params, tok = evaluate.build_learned(config, folder, env, 10)
     targets = tuple(config.get("eval", {}).get("objects", ())) or None  # trained objects
     scenes, keys, names, _ = evaluate.make_trials(env, condition, 1, targets or None)
