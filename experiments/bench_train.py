@@ -1,7 +1,7 @@
 """Where a training step's time goes, for one config: device step vs host data vs the real loop.
 
     python experiments/bench_train.py --config configs/sim_grasp.py \
-        [--out experiments/results/bench_train.json] [--steps 200] [--quick]
+        [--config.data.decode_threads=4 ...] [--out experiments/results/bench_train.json] [--quick]
 
 Writes a synthetic RLDS dataset of the config's shapes (``tests/synthetic.make_episodes``:
 episodes of the generator's format, drawn rather than simulated, so no MJX time is spent)
@@ -13,11 +13,11 @@ through the real writer, opens it with the real loader, and measures, in this or
 (d) the training loop as ``posa_jax.train`` runs it (next batch, copy, step, read the previous
     step's loss), steps/s, and the share of the loop spent waiting for data.
 The slowest of (b) and (c) bounds (d); the JSON says which. ``--quick`` shrinks the run for a CPU.
+``--config.<key>=<value>`` overrides the config as in ``posa_jax.train`` (the JSON records them).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -27,11 +27,13 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
 from posa_jax import compile_cache  # noqa: E402
-from posa_jax.config import load_config_file  # noqa: E402
+from posa_jax.config import validate_config  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
@@ -51,24 +53,33 @@ def rate(fn, seconds: float, min_calls: int = 3) -> tuple[float, int]:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="configs/sim_grasp.py")
-    ap.add_argument("--out", default="experiments/results/bench_train.json")
-    ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--length", type=int, default=100, help="steps per synthetic episode")
-    ap.add_argument("--seconds", type=float, default=10.0, help="time per measurement")
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args(argv)
+    config_flags.DEFINE_config_file("config", "configs/sim_grasp.py", "config file",
+                                    lock_config=True)
+    flags.DEFINE_string("out", "experiments/results/bench_train.json", "JSON result")
+    flags.DEFINE_integer("episodes", 64, "synthetic episodes")
+    flags.DEFINE_integer("length", 100, "steps per synthetic episode")
+    flags.DEFINE_float("seconds", 10.0, "time per measurement")
+    flags.DEFINE_bool("quick", False, "a small CPU run")
+    app.run(lambda _: bench(flags.FLAGS), argv=argv)
+
+
+def bench(args):
     # compiles here then also serve a training run that follows on the same machine
     cache = compile_cache.enable()
-    cfg = load_config_file(args.config)
+    cfg = args.config
+    episodes, length, seconds = args.episodes, args.length, args.seconds
     if args.quick:
-        args.episodes, args.length, args.seconds = 8, 40, 2.0
+        episodes, length, seconds = 8, 40, 2.0
         cfg.train.batch_size = 8
-    result = dict(config=args.config, batch_size=cfg.train.batch_size,
-                  image_size=cfg.model.image_size, provenance=provenance(),
-                  compile_cache=cache is not None, synthetic=dict(
-                      episodes=args.episodes, length=args.length))
+    validate_config(cfg)
+    overrides = [a for a in sys.argv[1:] if a.startswith("--config.")]
+    result = dict(config=config_flags.get_config_filename(flags.FLAGS["config"]),
+                  overrides=overrides, batch_size=cfg.train.batch_size,
+                  image_size=cfg.model.image_size,
+                  decode_threads=int(cfg.data.get("decode_threads", 0)),
+                  vit_attention=[cfg.model[k].attention_impl for k in ("clip_vision", "dino")],
+                  provenance=provenance(), compile_cache=cache is not None,
+                  synthetic=dict(episodes=episodes, length=length))
 
     def save():
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -82,7 +93,7 @@ def main(argv=None):
 
     tmp = tempfile.mkdtemp(prefix="bench_train_")
     t0 = time.perf_counter()
-    eps = make_episodes(args.episodes, args.length, cfg.model.image_size)
+    eps = make_episodes(episodes, length, cfg.model.image_size)
     rlds.write_episodes(eps, tmp, cfg.data.name, splits={"train": 0.9, "val": 0.1})
     del eps
     result["dataset_seconds"] = time.perf_counter() - t0
@@ -131,7 +142,7 @@ def main(argv=None):
 
     jax.block_until_ready(device_step())
     n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < args.seconds:
+    while time.perf_counter() - t0 < seconds:
         m = device_step()
         n += 1
     jax.block_until_ready(m)
@@ -140,16 +151,16 @@ def main(argv=None):
     log(f"device step alone: {result['device_step_per_s']:.1f} steps/s")
 
     # (c) loader alone, then with the copy to the device
-    result["loader_batches_per_s"], _ = rate(lambda: next(it), args.seconds)
+    result["loader_batches_per_s"], _ = rate(lambda: next(it), seconds)
     result["loader_copy_batches_per_s"], _ = rate(
-        lambda: jax.block_until_ready(shard_batch(next(it), data_sh)), args.seconds)
+        lambda: jax.block_until_ready(shard_batch(next(it), data_sh)), seconds)
     save()
     log(f"loader: {result['loader_batches_per_s']:.1f} batches/s, with copy "
           f"{result['loader_copy_batches_per_s']:.1f}")
 
     # (d) the training loop
     waited, pending, n, t0 = 0.0, None, 0, time.perf_counter()
-    while time.perf_counter() - t0 < args.seconds:
+    while time.perf_counter() - t0 < seconds:
         w = time.perf_counter()
         b = shard_batch(next(it), data_sh)
         waited += time.perf_counter() - w
