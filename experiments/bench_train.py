@@ -53,6 +53,7 @@ def rate(fn, seconds: float, min_calls: int = 3) -> tuple[float, int]:
 
 
 def main(argv=None):
+    argv = list(argv or sys.argv)
     config_flags.DEFINE_config_file("config", "configs/sim_grasp.py", "config file",
                                     lock_config=True)
     flags.DEFINE_string("out", "experiments/results/bench_train.json", "JSON result")
@@ -60,10 +61,11 @@ def main(argv=None):
     flags.DEFINE_integer("length", 100, "steps per synthetic episode")
     flags.DEFINE_float("seconds", 10.0, "time per measurement")
     flags.DEFINE_bool("quick", False, "a small CPU run")
-    app.run(lambda _: bench(flags.FLAGS), argv=argv)
+    overrides = [a for a in argv[1:] if a.startswith("--config.")]
+    app.run(lambda _: bench(flags.FLAGS, overrides), argv=argv)
 
 
-def bench(args):
+def bench(args, overrides: list[str]):
     # compiles here then also serve a training run that follows on the same machine
     cache = compile_cache.enable()
     cfg = args.config
@@ -72,7 +74,6 @@ def bench(args):
         episodes, length, seconds = 8, 40, 2.0
         cfg.train.batch_size = 8
     validate_config(cfg)
-    overrides = [a for a in sys.argv[1:] if a.startswith("--config.")]
     result = dict(config=config_flags.get_config_filename(flags.FLAGS["config"]),
                   overrides=overrides, batch_size=cfg.train.batch_size,
                   image_size=cfg.model.image_size,
