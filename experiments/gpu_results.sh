@@ -25,6 +25,8 @@
 #     --config.optim.total_steps=20000 --config.optim.warmup_steps=500 \
 #     --config.optim.anchor_warmup_steps=1000 --config.train.checkpoint_every=5000 \
 #     --config.train.val_every=5000" bash experiments/gpu_results.sh   # does it read the scene?
+#   T_SIM=0 T_POLICY=0 T_CHAIN=0 T_TASKS=0 T_TRAIN=250 BENCH_TRAIN_ARGS="--config.data.decode_threads=4" \
+#     bash experiments/gpu_results.sh     # why sim_grasp trains at 24-59 steps/s: device or host
 #   T_SIM=0 T_CHAIN=0 T_TASKS=0 T_POLICY=400 POLICY_ARGS="--only call1,train,call1_unrolled,call1_nocache" \
 #     bash experiments/gpu_results.sh     # the paper config's call and train step
 set -uo pipefail
@@ -43,7 +45,7 @@ pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
 [ "${T_POLICY:-140}" -gt 0 ] && stage "${T_POLICY:-140}" bench_policy \
   python experiments/bench_policy.py --repeats 20 ${POLICY_ARGS:-} --out "$R/bench_policy.json"
 [ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python experiments/bench_train.py \
-  --config configs/sim_grasp.py --out "$R/bench_train.json"
+  --config configs/sim_grasp.py ${BENCH_TRAIN_ARGS:-} --out "$R/bench_train.json"
 # GEN_ARGS / TRAIN_ARGS replace the defaults below (300 demos, 6000 steps); EVAL="" skips the
 # evaluation (unset: 100 trials per object).
 export CONFIG=configs/sim_grasp.py RUN=runs/grasp RESULTS="$R/grasp" EVAL=${EVAL---trials 100}
