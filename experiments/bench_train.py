@@ -74,10 +74,10 @@ def bench(args, overrides: list[str]):
         episodes, length, seconds = 8, 40, 2.0
         cfg.train.batch_size = 8
     validate_config(cfg)
-    result = dict(config=config_flags.get_config_filename(flags.FLAGS["config"]),
+    result = dict(config=config_flags.get_config_filename(args["config"]),
                   overrides=overrides, batch_size=cfg.train.batch_size,
                   image_size=cfg.model.image_size,
-                  decode_threads=int(cfg.data.get("decode_threads", 0)),
+                  decode_threads=cfg.data.decode_threads,
                   vit_attention=[cfg.model[k].attention_impl for k in ("clip_vision", "dino")],
                   provenance=provenance(), compile_cache=cache is not None,
                   synthetic=dict(episodes=episodes, length=length))
