@@ -19,6 +19,12 @@ Tables (rows are policy variants, each a set of config overrides, see ``VARIANTS
           protocol's layout. Train and val episodes are pooled before subsetting and split
           90/10 again; the largest subset is the full dataset and reuses the table-1 run.
 
+Training seeds (``--seeds``, default 3 on GPU, 1 with --quick): every variant is trained once
+per seed (``config.seed``); the config's own seed trains in ``<runs>/<variant>``, any other seed
+s in ``<runs>/<variant>_s<s>``. A table's cells pool the episodes of a variant's seeds and show
+the range of the per-seed rates; a second table lists each seed's run. A difference is marked
+only when the episode intervals and the seed ranges are both disjoint (see ``tables``).
+
 Workdirs are shared between tables (``posa`` is table 1's PosA, table 4's full model and table
 5's 200). Every call is resumable: finished trainings and evaluated cells are skipped; when the
 ``--budget`` (seconds, default 540 on GPU, unlimited with --quick) runs out, the running
@@ -70,33 +76,53 @@ EXIT_CALL_AGAIN = 3
 
 
 def _run(cfg, variants, args, budget, configs=None):
-    return runs.run_variants(cfg, variants, args.runs, args.conditions, budget,
-                             args.eval_reserve, configs, args.eval_group)
+    """Trains and evaluates every variant once per seed of ``args.seeds``. Returns (results
+    pooled over each variant's seeds, results per run, {run: training marker}, {variant:
+    [run, ...]})."""
+    base_seed = int(cfg.seed)
+    per_run, groups = runs.seeded(variants, args.seeds, base_seed)
+    configs = {r: (configs or {}).get(v, cfg) for v, rs in groups.items() for r in rs}
+    res, markers = runs.run_variants(cfg, per_run, args.runs, args.conditions, budget,
+                                     args.eval_reserve, configs, args.eval_group)
+    return tables.pool_seeds(res, groups), res, markers, groups
+
+
+def run_labels(groups: dict, seeds) -> dict:
+    """{run: 'PosA (ours), seed 1'}: the per-seed rows' labels."""
+    return {r: f"{LABELS.get(v, v)}, seed {s}" for v, rs in groups.items()
+            for r, s in zip(rs, seeds)}
+
+
+def _success(title: str, variants, cfg, args, budget):
+    res, per_run, _, groups = _run(cfg, variants, args, budget)
+    md = tables.success_table(res, title=title, labels=LABELS)
+    if len(args.seeds) > 1:
+        md += "\n" + tables.success_table(per_run, title=f"{title}: each training seed",
+                                           labels=run_labels(groups, args.seeds), marks=False)
+    return dict(res, seeds=list(args.seeds), runs=per_run["policies"], groups=groups), md
 
 
 def table1(cfg, args, budget):
-    res, _ = _run(cfg, VARIANTS["table1"], args, budget)
-    md = tables.success_table(res, title="Table 1 (sim): success rate by condition",
-                              labels=LABELS)
-    return res, md
+    return _success("Table 1 (sim): success rate by condition", VARIANTS["table1"], cfg, args,
+                    budget)
 
 
 def table4(cfg, args, budget):
-    res, _ = _run(cfg, VARIANTS["table4"], args, budget)
-    md = tables.success_table(res, title="Table 4 (sim): ablations", labels=LABELS)
-    return res, md
+    return _success("Table 4 (sim): ablations", VARIANTS["table4"], cfg, args, budget)
 
 
 def table3(cfg, args, budget):
-    res, markers = _run(cfg, VARIANTS["table3"], args, budget)
+    """One row per training run (each seed its own: training time and inference are per run)."""
+    _, res, markers, groups = _run(cfg, VARIANTS["table3"], args, budget)
     train = {n: dict(seconds=m.get("seconds"), steps=m.get("num_steps"),
                      steps_per_s=m.get("steps_per_s")) for n, m in markers.items()}
     cond = args.conditions[0]
     rows = tables.efficiency_rows(res, train, cond, float(cfg.sim.control_dt),
                                   int(cfg.eval.replan_every))
-    md = tables.efficiency_table({LABELS.get(k, k): v for k, v in rows.items()},
+    labels = run_labels(groups, args.seeds) if len(args.seeds) > 1 else LABELS
+    md = tables.efficiency_table({labels.get(k, k): v for k, v in rows.items()},
                                  title="Table 3 (sim): efficiency", condition=cond)
-    return dict(res, efficiency=rows), md
+    return dict(res, efficiency=rows, seeds=list(args.seeds)), md
 
 
 def table5(cfg, args, budget):
@@ -109,13 +135,18 @@ def table5(cfg, args, budget):
         variants[work] = {}
         configs[work] = runs.with_overrides(cfg, {"data.name": name})
         rows[f"{n} demos per object"] = work
-    res, _ = _run(cfg, variants, args, budget, configs)
+    res, per_run, _, groups = _run(cfg, variants, args, budget, configs)
     by_rows = dict(res, policies={r: res["policies"][w] for r, w in rows.items()},
-                   demos_per_object={str(n): c for n, c in counts.items()}, workdirs=rows)
+                   demos_per_object={str(n): c for n, c in counts.items()}, workdirs=rows,
+                   seeds=list(args.seeds), runs=per_run["policies"], groups=groups)
     # the most data is the reference row of the significance marks
     order = dict(reversed(list(by_rows["policies"].items())))
     md = tables.success_table(dict(by_rows, policies=order),
                               title="Table 5 (sim): PosA by demos per object", average=False)
+    if len(args.seeds) > 1:
+        md += "\n" + tables.success_table(per_run, title="Table 5 (sim): each training seed",
+                                           labels=run_labels(groups, args.seeds),
+                                           average=False, marks=False)
     md += "\nDemos per object actually kept (failed demos are dropped at generation): " + \
         "; ".join(f"{n}: {c}" for n, c in counts.items()) + "\n"
     return by_rows, md
@@ -140,6 +171,9 @@ def parse_args(argv=None):
     ap.add_argument("--trials", type=int, default=None, help="episodes per object per cell")
     ap.add_argument("--steps", type=int, default=None, help="training steps per variant")
     ap.add_argument("--data-dir", default=None, help="dataset folder (config.data.dir)")
+    ap.add_argument("--seeds", default=None,
+                    help="training seeds per variant: a count (from config.seed on) or a "
+                         "comma list (default 3, --quick 1)")
     ap.add_argument("--mirror", default=None,
                     help="also copy the small run records here at the end of the call")
     return ap.parse_args(argv)
@@ -176,6 +210,11 @@ def main(argv=None) -> int:
         args.eval_reserve = 0.0 if args.quick else 180.0
     budget = runs.Budget(args.budget)
     cfg = build_config(args)
+    try:
+        args.seeds = runs.parse_seeds(args.seeds or ("1" if args.quick else "3"), int(cfg.seed))
+    except ValueError as bad:
+        print(f"paper_tables: {bad}", file=sys.stderr)
+        return 2
     todo = list(BUILDERS) if args.table == "all" else [args.table]
     try:
         for t in todo:

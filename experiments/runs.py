@@ -256,6 +256,36 @@ def run_variants(config, variants: dict, runs_dir: str, conditions, budget: Budg
     return results, markers
 
 
+def parse_seeds(spec: str, base_seed: int = 0) -> list[int]:
+    """Training seeds from ``--seeds``: a count N (the N seeds from ``base_seed`` on) or a
+    comma-separated list ("0,3")."""
+    try:
+        if "," in spec:
+            seeds = [int(s) for s in spec.split(",") if s.strip()]
+        else:
+            seeds = list(range(base_seed, base_seed + int(spec)))
+    except ValueError:
+        raise ValueError(f"--seeds {spec!r}: give a count (3) or a comma list (0,1,2)") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds {spec!r}: need at least one seed, distinct and >= 0")
+    return seeds
+
+
+def seeded(variants: dict, seeds, base_seed: int = 0) -> tuple[dict, dict]:
+    """Every variant once per training seed (``config.seed``): ({run: overrides},
+    {variant: [run, ...]}). The run with the config's own seed keeps the variant's name and
+    overrides, so workdirs trained before seeds were asked for are reused; any other seed s
+    trains ``<variant>_s<s>`` with ``seed: s`` added to the overrides."""
+    out, groups = {}, {}
+    for name, over in variants.items():
+        groups[name] = []
+        for s in seeds:
+            run = name if s == base_seed else f"{name}_s{s}"
+            out[run] = dict(over) if s == base_seed else {**over, "seed": int(s)}
+            groups[name].append(run)
+    return out, groups
+
+
 # ----------------------------------------------------------------------------- data subsets
 class _Episodes:
     """Lazy sequence over (split dataset, index) pairs: decoded on access."""

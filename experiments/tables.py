@@ -12,6 +12,12 @@ Significance rule: two success rates differ significantly only when their 95% in
 overlap (a conservative test: non-overlapping 95% intervals imply p < 0.05, overlapping ones do
 not imply the opposite). A cell that differs from the reference row (the first policy, PosA)
 that way is marked ``*``; everything else is reported as not distinguishable at this sample size.
+
+Training seeds: a policy variant trained with several seeds (``pool_seeds``) has cells that pool
+the episodes of its seeds and keep each seed's own count under ``seeds``. The episode interval
+of a pooled cell says nothing about the spread between trainings, which can be larger, so two
+such cells count as different only when, besides their intervals, the ranges of their per-seed
+rates do not overlap either (every seed of one variant above every seed of the other).
 """
 
 from __future__ import annotations
@@ -39,17 +45,48 @@ def significant(a, b) -> bool:
 
 def pooled(cells) -> dict:
     """Success over several cells (e.g. the conditions of one policy) as one proportion:
-    dict(trials, successes, success_rate, ci95) with the Wilson interval of the pooled count."""
+    dict(trials, successes, success_rate, ci95) with the Wilson interval of the pooled count.
+    When every cell has the same per-seed runs (``seeds``), each seed is pooled too."""
     n = sum(int(c["trials"]) for c in cells)
     k = sum(int(c["successes"]) for c in cells)
-    return dict(trials=n, successes=k, success_rate=k / n if n else 0.0, ci95=list(wilson(k, n)))
+    out = dict(trials=n, successes=k, success_rate=k / n if n else 0.0, ci95=list(wilson(k, n)))
+    runs = [[s["run"] for s in c.get("seeds", [])] for c in cells]
+    if cells and runs[0] and all(r == runs[0] for r in runs):
+        out["seeds"] = [dict(pooled([c["seeds"][i] for c in cells]), run=run)
+                        for i, run in enumerate(runs[0])]
+    return out
+
+
+def pool_seeds(results: dict, groups: dict) -> dict:
+    """Results over training runs -> results over variants: ``groups[variant]`` names its runs
+    (one per seed); each of the variant's cells pools its runs' episodes (``pooled``) and keeps
+    the runs' own cells, trimmed to counts, under ``seeds``. A condition missing from any run is
+    left out."""
+    pols = results["policies"]
+    out = {}
+    for variant, names in groups.items():
+        conds = [c for c in pols[names[0]] if all(c in pols[n] for n in names)]
+        out[variant] = {}
+        for c in conds:
+            seeds = [dict(pooled([pols[n][c]]), run=n) for n in names]
+            out[variant][c] = dict(pooled(seeds), seeds=seeds)
+    return dict(results, policies=out)
+
+
+def seed_range(cell):
+    """(lowest, highest) per-seed success rate of a pooled cell, None with fewer than 2 seeds."""
+    rates = [s["success_rate"] for s in cell.get("seeds", [])]
+    return (min(rates), max(rates)) if len(rates) > 1 else None
 
 
 def fmt_cell(cell, mark: str = "") -> str:
-    """'74.9 [68, 81] (n=200)*' : success %, 95% interval in %, trial count, significance."""
+    """'74.9 [68, 81] (n=200)*' : success %, 95% interval in %, trial count, significance;
+    a cell pooled over seeds adds its per-seed range: '(n=600; seeds 70-80)'."""
     lo, hi = cell["ci95"]
+    sr = seed_range(cell)
+    seeds = f"; seeds {100 * sr[0]:.0f}-{100 * sr[1]:.0f}" if sr else ""
     return (f"{100 * cell['success_rate']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}] "
-            f"(n={cell['trials']}){mark}")
+            f"(n={cell['trials']}{seeds}){mark}")
 
 
 def _fmt(v, spec: str) -> str:
@@ -57,21 +94,25 @@ def _fmt(v, spec: str) -> str:
 
 
 def mark_vs(cell, ref) -> str:
-    """SIG_MARK when ``cell`` and the reference cell are significantly different."""
+    """SIG_MARK when ``cell`` and the reference cell are significantly different: disjoint
+    intervals and, when both were pooled over several seeds, disjoint per-seed ranges."""
     if ref is None or cell is ref:
+        return ""
+    ranges = seed_range(cell), seed_range(ref)
+    if None not in ranges and intervals_overlap(*ranges):
         return ""
     return SIG_MARK if significant(cell["ci95"], ref["ci95"]) else ""
 
 
 def success_table(results: dict, columns=None, title: str = "", average: bool = True,
-                  labels: dict | None = None) -> str:
+                  labels: dict | None = None, marks: bool = True) -> str:
     """Markdown: rows policies, columns conditions (+ pooled average); the first row is the
-    reference for the significance marks."""
+    reference for the significance marks (none with ``marks=False``)."""
     conds = list(columns or results["meta"]["conditions"])
     pols = results["policies"]
     labels = labels or {}
     names = list(pols)
-    ref = pols[names[0]] if names else {}
+    ref = pols[names[0]] if names and marks else {}
     head = ["Policy"] + [c.replace("_", " ") for c in conds] + (["Average"] if average else [])
     lines = ([f"### {title}", ""] if title else []) + [
         "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -88,10 +129,15 @@ def success_table(results: dict, columns=None, title: str = "", average: bool = 
             row.append(fmt_cell(avg, mark_vs(avg, ref_avg)) if avg else "-")
         lines.append("| " + " | ".join(row) + " |")
     pooled_note = "Average pools the trials of the columns. " if average else ""
+    seeded = any("seeds" in c for cells in pols.values() for c in cells.values())
+    seed_note = ("Cells pool the episodes of the variant's training seeds; 'seeds lo-hi' is the "
+                 "range of the per-seed rates, and a difference is marked only when the seed "
+                 "ranges do not overlap either. " if seeded else "")
+    mark_note = (f"{SIG_MARK} = the interval does not overlap the first row's (significant); "
+                 f"unmarked differences are not distinguishable at this sample size." if marks
+                 else "No significance marks in this table.")
     lines += ["", f"Success in % with the 95% Wilson interval and the trial count per cell; "
-              f"{pooled_note}{SIG_MARK} = the interval does not "
-              f"overlap the first row's (significant); unmarked differences are not "
-              f"distinguishable at this sample size."]
+              f"{pooled_note}{seed_note}{mark_note}"]
     return "\n".join(lines) + "\n"
 
 

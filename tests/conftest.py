@@ -31,26 +31,10 @@ def tiny_checkpoint(tmp_path_factory):
     loader, the statistics and ``LearnedPolicy`` run that path end to end; its dataset is
     ``<run>/../data``. Its world (``config.sim``) has one object slot, the target alone, so the
     MJX programs its users compile (diagnose's closed loop, the notebook) are the smaller ones."""
-    from posa_jax.data import rlds
-    from posa_jax.sim.defaults import sim_config
     from posa_jax.train import train
-    from tests.synthetic import make_episodes
-    from tests.test_policy import load_config
+    from tests.synthetic import tiny_run_config
     root = tmp_path_factory.mktemp("tiny_run")
-    data = root / "data"
-    rlds.write_episodes(make_episodes(4, length=30), str(data), splits={"train": 1.0})
-    cfg = load_config("tiny")
-    cfg.data.dir = str(data)
-    cfg.data.prefetch = 0
-    cfg.model.relative_actions = True
-    cfg.sim = sim_config()
-    cfg.sim.image_size, cfg.sim.num_slots = 32, 1
-    cfg.train.batch_size = 4
-    cfg.train.num_steps = 2
-    cfg.train.log_every = 1
-    cfg.optim.total_steps = 2
-    cfg.optim.warmup_steps = 1
-    summary = train(cfg, str(root / "run"), progress=False)
+    summary = train(tiny_run_config(str(root / "data")), str(root / "run"), progress=False)
     assert summary["finished"]
     return str(root / "run")
 

@@ -155,3 +155,26 @@ def source_index(path) -> dict:
     """Split -> the indices of the written episodes it holds (the writer's index file)."""
     with open(os.path.join(path, rlds.EPISODES_FILE)) as f:
         return json.load(f)["source_index"]
+
+
+def tiny_run_config(data_dir: str):
+    """configs/tiny.py trained for 2 steps at batch 4 on 4 synthetic 32 px episodes (written to
+    ``data_dir`` as RLDS, all train), with relative action chunks, in the 32 px simulator world
+    with one object slot (the target alone): the smallest real training and evaluation runs.
+    Tests that share this config share its compiled programs through the persistent cache."""
+    from posa_jax.config import load_config_file
+    from posa_jax.sim.defaults import sim_config
+    rlds.write_episodes(make_episodes(4, length=30), data_dir, splits={"train": 1.0})
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg = load_config_file(os.path.join(root, "configs", "tiny.py"))
+    cfg.data.dir = data_dir
+    cfg.data.prefetch = 0
+    cfg.model.relative_actions = True
+    cfg.sim = sim_config()
+    cfg.sim.image_size, cfg.sim.num_slots = 32, 1
+    cfg.train.batch_size = 4
+    cfg.train.num_steps = 2
+    cfg.train.log_every = 1
+    cfg.optim.total_steps = 2
+    cfg.optim.warmup_steps = 1
+    return cfg

@@ -155,3 +155,91 @@ def test_figure_helpers():
     assert figures.first_close([True, True]) is None   # closed from the start: no close event
     assert figures.find_sown({"a": {"b": {"cross_attn_weights": (5,)}}},
                              "cross_attn_weights") == 5
+
+
+def test_seeds_parse_and_expand():
+    assert runs.parse_seeds("3") == [0, 1, 2]
+    assert runs.parse_seeds("2", base_seed=5) == [5, 6]
+    assert runs.parse_seeds("0,4") == [0, 4]
+    for bad in ("x", "0", "1,1", "-1,2"):
+        with pytest.raises(ValueError, match="--seeds"):
+            runs.parse_seeds(bad)
+    per_run, groups = runs.seeded({"posa": {}, "uniform": {"model.refine": "none"}}, [0, 2])
+    assert groups == {"posa": ["posa", "posa_s2"], "uniform": ["uniform", "uniform_s2"]}
+    # the config's own seed keeps the name and overrides: older workdirs are reused as is
+    assert per_run["posa"] == {} and per_run["posa_s2"] == {"seed": 2}
+    assert per_run["uniform_s2"] == {"model.refine": "none", "seed": 2}
+    _, groups = runs.seeded({"posa": {}}, [1, 2], base_seed=1)
+    assert groups == {"posa": ["posa", "posa_s2"]}
+
+
+def seeded_results(a_runs, b_runs):
+    """Two variants' basic cells, one (successes, trials) pair per seed."""
+    pols = {}
+    for v, per_seed in (("posa", a_runs), ("uniform", b_runs)):
+        for i, (k, n) in enumerate(per_seed):
+            pols[v if i == 0 else f"{v}_s{i}"] = {"basic": cell(k, n), "other": cell(k, n)}
+    groups = {v: [v] + [f"{v}_s{i}" for i in range(1, len(s))]
+              for v, s in (("posa", a_runs), ("uniform", b_runs))}
+    return tables.pool_seeds(dict(meta=dict(conditions=["basic"]), policies=pols), groups)
+
+
+def test_pool_seeds_and_the_seed_aware_mark():
+    res = seeded_results([(90, 100), (20, 100)], [(10, 100), (15, 100)])
+    posa = res["policies"]["posa"]["basic"]
+    assert (posa["successes"], posa["trials"]) == (110, 200)
+    assert posa["ci95"] == pytest.approx(list(wilson(110, 200)))
+    assert [s["run"] for s in posa["seeds"]] == ["posa", "posa_s1"]
+    assert tables.seed_range(posa) == (0.2, 0.9)
+    uni = res["policies"]["uniform"]["basic"]
+    # pooled 55% vs 12.5% of 200: disjoint episode intervals, and the seed ranges [20, 90] and
+    # [10, 15] are disjoint too -> marked
+    assert tables.significant(posa["ci95"], uni["ci95"])
+    assert tables.mark_vs(uni, posa) == "*"
+    # one PosA seed as bad as the baseline: the seed ranges overlap -> not marked
+    res2 = seeded_results([(90, 100), (12, 100)], [(10, 100), (15, 100)])
+    p2, u2 = res2["policies"]["posa"]["basic"], res2["policies"]["uniform"]["basic"]
+    assert tables.significant(p2["ci95"], u2["ci95"]) and tables.mark_vs(u2, p2) == ""
+    md = tables.success_table(res2, labels={"posa": "PosA"})
+    row = [ln for ln in md.splitlines() if ln.startswith("| uniform")][0]
+    assert "12.5 [9, 18] (n=200; seeds 10-15) |" in row and "*" not in row
+    assert "seed ranges do not overlap" in md
+    # the average pools each seed over the conditions too
+    avg = tables.pooled(list(res2["policies"]["posa"].values()))
+    assert [s["trials"] for s in avg["seeds"]] == [200, 200]
+    assert [s["successes"] for s in avg["seeds"]] == [180, 24]
+    no_marks = tables.success_table(res, marks=False)
+    assert "*" not in no_marks.replace("**", "") and "No significance marks" in no_marks
+
+
+def test_seeded_variants_train_evaluate_and_resume(tmp_path, capsys):
+    """paper_tables' train-then-evaluate loop for real at the smallest size: one variant x two
+    training seeds on 4 synthetic episodes (2 steps each), each judged in one basic episode.
+    Each seed trains in its own workdir from its own initial params, the table pools them, and
+    the same call again redoes nothing (no time left, yet it returns the same cells)."""
+    import argparse
+    from experiments import paper_tables
+    from posa_jax.evaluate import eval_defaults
+    from tests.synthetic import tiny_run_config
+    cfg = tiny_run_config(str(tmp_path / "data"))
+    cfg.eval = eval_defaults()
+    cfg.eval.trials, cfg.eval.objects, cfg.eval.videos, cfg.eval.max_batch = 1, ("bread",), 0, 0
+    cfg.sim.episode_length = 20
+    args = argparse.Namespace(seeds=[0, 1], runs=str(tmp_path / "runs"), conditions=["basic"],
+                              eval_reserve=0.0, eval_group=0)
+    res, per_run, markers, groups = paper_tables._run(cfg, {"full": {}}, args, runs.Budget(0))
+    assert groups == {"full": ["full", "full_s1"]}
+    assert markers["full_s1"]["overrides"] == {"seed": 1} and markers["full"]["overrides"] == {}
+    assert all(m["finished"] for m in markers.values())
+    saved = [json.load(open(tmp_path / "runs" / r / "config.json")) for r in groups["full"]]
+    assert [c["seed"] for c in saved] == [0, 1]
+    first = [json.load(open(tmp_path / "runs" / r / "train_history.json"))[0]["loss"]
+             for r in groups["full"]]
+    assert first[0] != first[1]          # different initial params and batches
+    pooled_cell = res["policies"]["full"]["basic"]
+    assert pooled_cell["trials"] == 2 and len(pooled_cell["seeds"]) == 2
+    assert [per_run["policies"][r]["basic"]["trials"] for r in groups["full"]] == [1, 1]
+    capsys.readouterr()
+    again = paper_tables._run(cfg, {"full": {}}, args, runs.Budget(1e-9))
+    assert again[0]["policies"] == res["policies"]
+    assert "[train]" not in capsys.readouterr().out
