@@ -75,7 +75,7 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
                           seed=config.seed, shuffle=shuffle,
                           block_episodes=config.data.block_episodes,
                           prefetch=config.data.prefetch, num_shards=jax.process_count(),
-                          decode_threads=config.data.get("decode_threads", 0),
+                          decode_threads=int(config.data.decode_threads),
                           shard_index=jax.process_index(),
                           relative=bool(config.model.relative_actions),
                           chunk_steps=bool(config.model.get("chunk_step_stats", False)))
