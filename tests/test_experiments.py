@@ -227,10 +227,14 @@ def test_seeded_variants_train_evaluate_and_resume(tmp_path, capsys):
     cfg.sim.episode_length = 20
     args = argparse.Namespace(seeds=[0, 1], runs=str(tmp_path / "runs"), conditions=["basic"],
                               eval_reserve=0.0, eval_group=0)
-    res, per_run, markers, groups = paper_tables._run(cfg, {"full": {}}, args, runs.Budget(0))
+    res, md = paper_tables._success("T", {"full": {}}, cfg, args, runs.Budget(0))
+    groups = res["groups"]
     assert groups == {"full": ["full", "full_s1"]}
+    markers = {r: runs.read_marker(str(tmp_path / "runs" / r)) for r in groups["full"]}
     assert markers["full_s1"]["overrides"] == {"seed": 1} and markers["full"]["overrides"] == {}
     assert all(m["finished"] for m in markers.values())
+    seed_rows = md.split("### T: each training seed")[1].splitlines()
+    assert any(r.startswith("| full, seed 1 | ") and r.endswith("(n=1) |") for r in seed_rows)
     saved = [json.load(open(tmp_path / "runs" / r / "config.json")) for r in groups["full"]]
     assert [c["seed"] for c in saved] == [0, 1]
     first = [json.load(open(tmp_path / "runs" / r / "train_history.json"))[0]["loss"]
@@ -238,7 +242,7 @@ def test_seeded_variants_train_evaluate_and_resume(tmp_path, capsys):
     assert first[0] != first[1]          # different initial params and batches
     pooled_cell = res["policies"]["full"]["basic"]
     assert pooled_cell["trials"] == 2 and len(pooled_cell["seeds"]) == 2
-    assert [per_run["policies"][r]["basic"]["trials"] for r in groups["full"]] == [1, 1]
+    assert [res["runs"][r]["basic"]["trials"] for r in groups["full"]] == [1, 1]
     capsys.readouterr()
     again = paper_tables._run(cfg, {"full": {}}, args, runs.Budget(1e-9))
     assert again[0]["policies"] == res["policies"]
