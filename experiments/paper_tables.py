@@ -198,7 +198,22 @@ def run_table(table: str, args, cfg, budget) -> tuple[str, str]:
     payload, md = BUILDERS[table](cfg, targs, budget)
     payload.setdefault("meta", {})["mode"] = "quick" if args.quick else "gpu"
     root = args.out or os.path.join(runs.HERE, "results", *(["quick"] if args.quick else []))
-    return tables.write_outputs(os.path.join(root, table), table, payload, md)
+    out = tables.write_outputs(os.path.join(root, table), table, payload, md)
+    seed_plot(payload, os.path.join(root, table, f"{table}_seeds.png"))
+    return out
+
+
+def seed_plot(payload: dict, path: str) -> bool:
+    """Each variant's success pooled over the table's conditions, per seed and over the seeds
+    (``viz.seed_spread``); written only when the variants were trained with several seeds."""
+    from posa_jax import viz
+    avg = {LABELS.get(v, v): tables.pooled(list(cells.values()))
+           for v, cells in payload["policies"].items() if cells}
+    if not avg or not all(len(c.get("seeds", [])) > 1 for c in avg.values()):
+        return False
+    conds = ", ".join(payload.get("meta", {}).get("conditions", []))
+    viz.seed_spread(avg, path, title=f"success over {conds}: per seed and pooled")
+    return True
 
 
 def main(argv=None) -> int:

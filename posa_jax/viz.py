@@ -123,3 +123,36 @@ def loss_curves(history: list[dict], path: str, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def seed_spread(cells: dict, path: str, title: str = "", ylabel: str = "success rate") -> None:
+    """The spread between training seeds against the episode intervals: one column per variant,
+    each seed's rate with its 95% interval (dots and whiskers, labelled by run) and the rate
+    pooled over the seeds with its interval (a grey band and line).
+
+    ``cells[variant]``: a cell pooled over seeds (``experiments/tables.pool_seeds`` or
+    ``pooled``): ``success_rate``, ``ci95`` and ``seeds`` = [cell with ``run``, ...]."""
+    plt = _agg()
+    fig, ax = plt.subplots(figsize=(1.2 + 1.5 * len(cells), 3.2))
+    for x, (name, cell) in enumerate(cells.items()):
+        lo, hi = cell["ci95"]
+        ax.fill_between([x - 0.35, x + 0.35], lo, hi, color="0.85", zorder=0)
+        ax.plot([x - 0.35, x + 0.35], [cell["success_rate"]] * 2, color="0.3", zorder=1)
+        seeds = cell.get("seeds", [])
+        offsets = np.linspace(-0.2, 0.2, len(seeds)) if len(seeds) > 1 else [0.0]
+        for i, (dx, s) in enumerate(zip(offsets, seeds)):  # colour: the seed's place
+            r, (slo, shi) = s["success_rate"], s["ci95"]
+            ax.errorbar(x + dx, r, yerr=[[r - slo], [shi - r]], fmt="o", ms=4, capsize=2,
+                        color=f"C{i}", zorder=2)
+            ax.annotate(str(s.get("run", "")), (x + dx, shi), fontsize=6, ha="center",
+                        va="bottom", rotation=90)
+    ax.set_xticks(range(len(cells)))
+    ax.set_xticklabels(list(cells), fontsize=8)
+    ax.set_xlim(-0.6, len(cells) - 0.4)
+    ax.set_ylim(0, min(1.0, 0.15 + max(max(s["ci95"][1] for s in c.get("seeds", [c]))
+                                        for c in cells.values())))
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or "per seed (dots, 95% CI) and pooled over seeds (band)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -184,7 +184,7 @@ def seeded_results(a_runs, b_runs):
     return tables.pool_seeds(dict(meta=dict(conditions=["basic"]), policies=pols), groups)
 
 
-def test_pool_seeds_and_the_seed_aware_mark():
+def test_pool_seeds_the_seed_aware_mark_and_the_seed_plot(tmp_path):
     res = seeded_results([(90, 100), (20, 100)], [(10, 100), (15, 100)])
     posa = res["policies"]["posa"]["basic"]
     assert (posa["successes"], posa["trials"]) == (110, 200)
@@ -208,6 +208,11 @@ def test_pool_seeds_and_the_seed_aware_mark():
     avg = tables.pooled(list(res2["policies"]["posa"].values()))
     assert [s["trials"] for s in avg["seeds"]] == [200, 200]
     assert [s["successes"] for s in avg["seeds"]] == [180, 24]
+    from experiments import paper_tables
+    png = tmp_path / "t_seeds.png"
+    assert paper_tables.seed_plot(res2, str(png)) and png.stat().st_size > 1000
+    one_seed = seeded_results([(9, 10)], [(1, 10)])
+    assert not paper_tables.seed_plot(one_seed, str(tmp_path / "none.png"))
     no_marks = tables.success_table(res, marks=False)
     assert "*" not in no_marks.replace("**", "") and "No significance marks" in no_marks
 
