@@ -125,15 +125,19 @@ def loss_curves(history: list[dict], path: str, title: str = "") -> None:
     plt.close(fig)
 
 
-def seed_spread(cells: dict, path: str, title: str = "", ylabel: str = "success rate") -> None:
+def seed_spread(cells: dict, path: str | None, title: str = "", ylabel: str = "success rate",
+                ax=None) -> None:
     """The spread between training seeds against the episode intervals: one column per variant,
     each seed's rate with its 95% interval (dots and whiskers, labelled by run) and the rate
     pooled over the seeds with its interval (a grey band and line).
 
     ``cells[variant]``: a cell pooled over seeds (``experiments/tables.pool_seeds`` or
-    ``pooled``): ``success_rate``, ``ci95`` and ``seeds`` = [cell with ``run``, ...]."""
+    ``pooled``): ``success_rate``, ``ci95`` and ``seeds`` = [cell with ``run``, ...]. With
+    ``ax`` (a matplotlib axes) it draws there and saves nothing."""
     plt = _agg()
-    fig, ax = plt.subplots(figsize=(1.2 + 1.5 * len(cells), 3.2))
+    fig = None
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(1.2 + 1.5 * len(cells), 3.2))
     for x, (name, cell) in enumerate(cells.items()):
         lo, hi = cell["ci95"]
         ax.fill_between([x - 0.35, x + 0.35], lo, hi, color="0.85", zorder=0)
@@ -153,6 +157,7 @@ def seed_spread(cells: dict, path: str, title: str = "", ylabel: str = "success 
                                         for c in cells.values())))
     ax.set_ylabel(ylabel)
     ax.set_title(title or "per seed (dots, 95% CI) and pooled over seeds (band)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    if fig is not None:
+        fig.tight_layout()
+        fig.savefig(path, dpi=130)
+        plt.close(fig)

@@ -252,3 +252,24 @@ def test_seeded_variants_train_evaluate_and_resume(tmp_path, capsys):
     again = paper_tables._run(cfg, {"full": {}}, args, runs.Budget(1e-9))
     assert again[0]["policies"] == res["policies"]
     assert "[train]" not in capsys.readouterr().out
+
+
+def test_cpu_seed_plot_groups_runs_by_variant(tmp_path):
+    from experiments import plot_cpu_seeds as P
+    runs_ = {"posa": {}, "posa_s2": {}, "posa_s1": {}, "no_anchor_loss": {}, "wide_sigma_s1": {}}
+    assert P.seed_groups(runs_) == {"posa": ["posa", "posa_s1", "posa_s2"],
+                                    "no_anchor_loss": ["no_anchor_loss"],
+                                    "wide_sigma": ["wide_sigma_s1"]}
+    cl = [dict(successes=k, episodes=92, lifted_after_grasp=k * 3, grasped=60) for k in (3, 9)]
+    res = {"device": "cpu", "runs": {"posa": {"closed_loop": cl[0]},
+                                     "posa_s1": {"closed_loop": cl[1]}}}
+    cells = P.measure_cells(res["runs"], P.seed_groups(res["runs"]), "successes", "episodes")
+    assert (cells["posa"]["successes"], cells["posa"]["trials"]) == (12, 184)
+    assert [s["run"] for s in cells["posa"]["seeds"]] == ["posa", "posa_s1"]
+    src = tmp_path / "r.json"
+    src.write_text(json.dumps(res))
+    assert P.main(["--results", str(src)]) == 0
+    assert (tmp_path / "r_seeds.png").stat().st_size > 1000
+    src.write_text("{}")
+    with pytest.raises(SystemExit, match="no 'runs' section"):
+        P.main(["--results", str(src)])

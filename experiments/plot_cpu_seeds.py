@@ -1,0 +1,79 @@
+"""The CPU seed comparison as a picture: per-seed success and lifted-after-the-grasp rates of
+each variant with their 95% intervals, against the rates pooled over the variant's seeds.
+
+    python experiments/plot_cpu_seeds.py [--results experiments/results/posa_vs_uniform_cpu.json]
+
+Reads the results file's ``runs`` (``<variant>``, ``<variant>_s1``, ... are one variant's
+training seeds) and writes ``<results stem>_seeds.png`` beside it (``--out`` elsewhere).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from posa_jax import viz  # noqa: E402
+from posa_jax.evaluate import wilson  # noqa: E402
+
+DEFAULT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                       "posa_vs_uniform_cpu.json")
+MEASURES = {"success": ("successes", "episodes"), "lifted after the grasp":
+            ("lifted_after_grasp", "grasped")}
+
+
+def proportion(k: int, n: int, run: str = "") -> dict:
+    return dict(run=run, successes=int(k), trials=int(n), success_rate=k / n if n else 0.0,
+                ci95=list(wilson(k, n)))
+
+
+def seed_groups(runs: dict) -> dict:
+    """{variant: [run, ...]}: runs named ``<variant>`` or ``<variant>_s<k>``, seed order."""
+    groups: dict = {}
+    for run in runs:
+        m = re.fullmatch(r"(.+?)(?:_s(\d+))?", run)
+        groups.setdefault(m.group(1), []).append((int(m.group(2) or 0), run))
+    return {v: [r for _, r in sorted(rs)] for v, rs in groups.items()}
+
+
+def measure_cells(runs: dict, groups: dict, num: str, den: str) -> dict:
+    """{variant: pooled cell with per-seed cells} of one closed-loop proportion."""
+    out = {}
+    for v, names in groups.items():
+        seeds = [proportion(runs[r]["closed_loop"][num], runs[r]["closed_loop"][den], r)
+                 for r in names]
+        k, n = sum(s["successes"] for s in seeds), sum(s["trials"] for s in seeds)
+        out[v] = dict(proportion(k, n), seeds=seeds)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", default=DEFAULT)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    res = json.load(open(args.results))
+    if "runs" not in res:
+        raise SystemExit(f"{args.results} has no 'runs' section (a CPU seed comparison file)")
+    groups = seed_groups(res["runs"])
+    plt = viz._agg()
+    width = len(MEASURES) * (1 + 1.1 * len(groups))
+    fig, axes = plt.subplots(1, len(MEASURES), figsize=(width, 3.4))
+    for ax, (label, (num, den)) in zip(axes, MEASURES.items()):
+        viz.seed_spread(measure_cells(res["runs"], groups, num, den), None, ax=ax,
+                        title=f"{label} (of {den})", ylabel="rate")
+    fig.suptitle(f"{res.get('device', '')}: per seed (dots, 95% CI) and pooled over seeds "
+                 f"(grey band)", fontsize=9)
+    fig.tight_layout()
+    out = args.out or os.path.splitext(args.results)[0] + "_seeds.png"
+    fig.savefig(out, dpi=130)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
