@@ -212,7 +212,8 @@ def seed_plot(payload: dict, path: str) -> bool:
     if not avg or not all(len(c.get("seeds", [])) > 1 for c in avg.values()):
         return False
     conds = ", ".join(payload.get("meta", {}).get("conditions", []))
-    viz.seed_spread(avg, path, title=f"success over {conds}: per seed and pooled")
+    viz.seed_spread(avg, path, title=f"success over {conds}: per seed and pooled",
+                    seed_names=[f"seed {s}" for s in payload.get("seeds", [])])
     return True
 
 

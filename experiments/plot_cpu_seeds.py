@@ -31,12 +31,19 @@ def proportion(k: int, n: int, run: str = "") -> dict:
                 ci95=list(wilson(k, n)))
 
 
+RUN = re.compile(r"(.+?)(?:_s(\d+))?")
+
+
+def seed_of(run: str) -> int:
+    """``<variant>`` is seed 0, ``<variant>_s<k>`` seed k."""
+    return int(RUN.fullmatch(run).group(2) or 0)
+
+
 def seed_groups(runs: dict) -> dict:
     """{variant: [run, ...]}: runs named ``<variant>`` or ``<variant>_s<k>``, seed order."""
     groups: dict = {}
     for run in runs:
-        m = re.fullmatch(r"(.+?)(?:_s(\d+))?", run)
-        groups.setdefault(m.group(1), []).append((int(m.group(2) or 0), run))
+        groups.setdefault(RUN.fullmatch(run).group(1), []).append((seed_of(run), run))
     return {v: [r for _, r in sorted(rs)] for v, rs in groups.items()}
 
 
@@ -60,12 +67,14 @@ def main(argv=None) -> int:
     if "runs" not in res:
         raise SystemExit(f"{args.results} has no 'runs' section (a CPU seed comparison file)")
     groups = seed_groups(res["runs"])
+    most = max(groups.values(), key=len)
+    names = [f"seed {seed_of(r)}" for r in most]
     plt = viz._agg()
     width = len(MEASURES) * (1 + 1.1 * len(groups))
     fig, axes = plt.subplots(1, len(MEASURES), figsize=(width, 3.4))
     for ax, (label, (num, den)) in zip(axes, MEASURES.items()):
         viz.seed_spread(measure_cells(res["runs"], groups, num, den), None, ax=ax,
-                        title=f"{label} (of {den})", ylabel="rate")
+                        title=f"{label} (of {den})", ylabel="rate", seed_names=names)
     fig.suptitle(f"{res.get('device', '')}: per seed (dots, 95% CI) and pooled over seeds "
                  f"(grey band)", fontsize=9)
     fig.tight_layout()

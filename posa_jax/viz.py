@@ -126,14 +126,15 @@ def loss_curves(history: list[dict], path: str, title: str = "") -> None:
 
 
 def seed_spread(cells: dict, path: str | None, title: str = "", ylabel: str = "success rate",
-                ax=None) -> None:
+                ax=None, seed_names=None) -> None:
     """The spread between training seeds against the episode intervals: one column per variant,
-    each seed's rate with its 95% interval (dots and whiskers, labelled by run) and the rate
+    each seed's rate with its 95% interval (dots and whiskers, one colour per seed) and the rate
     pooled over the seeds with its interval (a grey band and line).
 
     ``cells[variant]``: a cell pooled over seeds (``experiments/tables.pool_seeds`` or
-    ``pooled``): ``success_rate``, ``ci95`` and ``seeds`` = [cell with ``run``, ...]. With
-    ``ax`` (a matplotlib axes) it draws there and saves nothing."""
+    ``pooled``): ``success_rate``, ``ci95`` and ``seeds`` = [per-seed cell, ...], the i-th
+    of every variant trained with the same seed, named ``seed_names[i]`` in the legend (default
+    'seed #i'). With ``ax`` (a matplotlib axes) it draws there and saves nothing."""
     plt = _agg()
     fig = None
     if ax is None:
@@ -146,16 +147,16 @@ def seed_spread(cells: dict, path: str | None, title: str = "", ylabel: str = "s
         offsets = np.linspace(-0.2, 0.2, len(seeds)) if len(seeds) > 1 else [0.0]
         for i, (dx, s) in enumerate(zip(offsets, seeds)):  # colour: the seed's place
             r, (slo, shi) = s["success_rate"], s["ci95"]
+            name = seed_names[i] if seed_names and i < len(seed_names) else f"seed #{i}"
             ax.errorbar(x + dx, r, yerr=[[r - slo], [shi - r]], fmt="o", ms=4, capsize=2,
-                        color=f"C{i}", zorder=2)
-            ax.annotate(str(s.get("run", "")), (x + dx, shi), fontsize=6, ha="center",
-                        va="bottom", rotation=90)
+                        color=f"C{i}", zorder=2, label=None if x else name)
     ax.set_xticks(range(len(cells)))
     ax.set_xticklabels(list(cells), fontsize=8)
     ax.set_xlim(-0.6, len(cells) - 0.4)
-    ax.set_ylim(0, min(1.0, 0.15 + max(max(s["ci95"][1] for s in c.get("seeds", [c]))
-                                        for c in cells.values())))
+    ax.set_ylim(0, min(1.0, 0.1 + max(max(s["ci95"][1] for s in c.get("seeds", [c]))
+                                       for c in cells.values())))
     ax.set_ylabel(ylabel)
+    ax.legend(fontsize=7, loc="upper right")
     ax.set_title(title or "per seed (dots, 95% CI) and pooled over seeds (band)", fontsize=9)
     if fig is not None:
         fig.tight_layout()
