@@ -140,6 +140,18 @@ def plot_attention(panels: list[dict], titles: list[str], path: str) -> None:
 
 
 # ----------------------------------------------------------------------------- grasp points
+def first_seed_runs(results: dict) -> dict:
+    """The results to draw distance curves from. A table trained with several seeds keeps its
+    per-episode curves only in each run's cells (``runs``; the pooled cells have counts), so
+    each variant is drawn from its first seed's run, labelled with that seed."""
+    if "runs" not in results or "groups" not in results:
+        return results
+    seeds = results.get("seeds") or [0]
+    pols = {f"{v} (seed {seeds[0]})": results["runs"][rs[0]]
+            for v, rs in results["groups"].items()}
+    return dict(results, policies=pols)
+
+
 def first_close(closed: np.ndarray) -> int | None:
     """Index of the first open -> closed change of a [T] gripper signal, or None."""
     ev = np.asarray(anchors.gripper_events(np.asarray(closed, bool))) & np.asarray(closed, bool)
@@ -206,7 +218,7 @@ def main(argv=None) -> int:
     if "distance" in todo:
         import json
         res = json.load(open(a.results or os.path.join(res_root, "table1", "table1.json")))
-        viz.distance_curves(res, os.path.join(out, "distance_curves.png"))
+        viz.distance_curves(first_seed_runs(res), os.path.join(out, "distance_curves.png"))
     if "attention" in todo:
         ckpts = [a.without or os.path.join(runs_dir, "no_anchor_loss"),
                  a.with_ckpt or os.path.join(runs_dir, "posa")]

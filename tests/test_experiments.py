@@ -151,6 +151,12 @@ def test_figure_helpers():
     assert got["maps"][0, 1, 1] == 0.2 and got["maps"][1, 1, 1] == 0.2
     assert (got["time"], got["other"]) == (0.1, pytest.approx(0.2))
     assert got["visual_share"] == pytest.approx(0.7)
+    pooled = {"policies": {"posa": {"basic": {"trials": 2}}}, "seeds": [0, 1],
+              "groups": {"posa": ["posa", "posa_s1"]},
+              "runs": {"posa": {"basic": {"distance_curve": 1}}, "posa_s1": {}}}
+    assert figures.first_seed_runs(pooled)["policies"] == {
+        "posa (seed 0)": {"basic": {"distance_curve": 1}}}
+    assert figures.first_seed_runs(results()) == results()   # one seed: as it is
     assert figures.first_close([False, False, True, True, False, True]) == 2
     assert figures.first_close([True, True]) is None   # closed from the start: no close event
     assert figures.find_sown({"a": {"b": {"cross_attn_weights": (5,)}}},
