@@ -15,20 +15,15 @@ import os
 import re
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [HERE, os.path.dirname(HERE)]
 
+import tables  # noqa: E402
 from posa_jax import viz  # noqa: E402
-from posa_jax.evaluate import wilson  # noqa: E402
 
-DEFAULT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                       "posa_vs_uniform_cpu.json")
+DEFAULT = os.path.join(HERE, "results", "posa_vs_uniform_cpu.json")
 MEASURES = {"success": ("successes", "episodes"), "lifted after the grasp":
             ("lifted_after_grasp", "grasped")}
-
-
-def proportion(k: int, n: int, run: str = "") -> dict:
-    return dict(run=run, successes=int(k), trials=int(n), success_rate=k / n if n else 0.0,
-                ci95=list(wilson(k, n)))
 
 
 RUN = re.compile(r"(.+?)(?:_s(\d+))?")
@@ -51,10 +46,10 @@ def measure_cells(runs: dict, groups: dict, num: str, den: str) -> dict:
     """{variant: pooled cell with per-seed cells} of one closed-loop proportion."""
     out = {}
     for v, names in groups.items():
-        seeds = [proportion(runs[r]["closed_loop"][num], runs[r]["closed_loop"][den], r)
-                 for r in names]
-        k, n = sum(s["successes"] for s in seeds), sum(s["trials"] for s in seeds)
-        out[v] = dict(proportion(k, n), seeds=seeds)
+        cl = [runs[r]["closed_loop"] for r in names]
+        seeds = [dict(tables.pooled([dict(successes=c[num], trials=c[den])]), run=r)
+                 for c, r in zip(cl, names)]
+        out[v] = dict(tables.pooled(seeds), seeds=seeds)
     return out
 
 

@@ -139,7 +139,8 @@ def seed_spread(cells: dict, path: str | None, title: str = "", ylabel: str = "s
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(1.2 + 1.5 * len(cells), 3.2))
-    for x, (name, cell) in enumerate(cells.items()):
+    labelled = set()   # seed places already in the legend
+    for x, cell in enumerate(cells.values()):
         lo, hi = cell["ci95"]
         ax.fill_between([x - 0.35, x + 0.35], lo, hi, color="0.85", zorder=0)
         ax.plot([x - 0.35, x + 0.35], [cell["success_rate"]] * 2, color="0.3", zorder=1)
@@ -147,9 +148,10 @@ def seed_spread(cells: dict, path: str | None, title: str = "", ylabel: str = "s
         offsets = np.linspace(-0.2, 0.2, len(seeds)) if len(seeds) > 1 else [0.0]
         for i, (dx, s) in enumerate(zip(offsets, seeds)):  # colour: the seed's place
             r, (slo, shi) = s["success_rate"], s["ci95"]
-            name = seed_names[i] if seed_names and i < len(seed_names) else f"seed #{i}"
+            legend = seed_names[i] if seed_names and i < len(seed_names) else f"seed #{i}"
             ax.errorbar(x + dx, r, yerr=[[r - slo], [shi - r]], fmt="o", ms=4, capsize=2,
-                        color=f"C{i}", zorder=2, label=None if x else name)
+                        color=f"C{i}", zorder=2, label=None if i in labelled else legend)
+            labelled.add(i)
     ax.set_xticks(range(len(cells)))
     ax.set_xticklabels(list(cells), fontsize=8)
     ax.set_xlim(-0.6, len(cells) - 0.4)
