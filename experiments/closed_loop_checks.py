@@ -22,17 +22,30 @@ from posa_jax.sim import assets, objects, scene as scene_lib
 _demo_scenes = jax.jit(generate.demo_scenes, static_argnums=0)
 
 
-def demo_trials(env, episodes):
+def demo_trials(env, episodes, condition: str | None = None,
+                new_distractors: int | None = None):
     """The scenes the demos ``episodes`` were recorded in, rebuilt from their metadata (object,
     seed, grid cell, condition) by the generator's own ``demo_scenes``: (scenes, env keys,
-    object names). The first observation of a rollout from them is the demo's first frame."""
+    object names). The first observation of a rollout from them is the demo's first frame.
+
+    A changed demo scene, for robustness in scenes a small policy can solve: ``condition``
+    samples every scene under that condition instead of the demo's (same seed, so the target's
+    pose, colour jitter and env key stay the demo's; the condition's appearance ranges and
+    distractor pool apply), and ``new_distractors`` = k >= 1 redraws the distractors (objects
+    and places; ``generate.demo_scenes``)."""
+    if condition is not None and condition not in scene_lib.CONDITIONS:
+        raise ValueError(f"unknown condition {condition!r}; valid: "
+                         f"{', '.join(scene_lib.CONDITIONS)}")
+    if new_distractors is not None and new_distractors < 1:
+        raise ValueError(f"new_distractors={new_distractors}: give k >= 1 (one redraw per k), "
+                         f"or None for the demos' own distractors")
     metas = [ep["episode_metadata"] for ep in episodes]
     parts = [_demo_scenes(  # one demo at a time: one compile per condition
-        scene_lib.make_prior(m["condition"], num_slots=int(env.cfg.num_slots),
+        scene_lib.make_prior(condition or m["condition"], num_slots=int(env.cfg.num_slots),
                              disk_radius=float(env.cfg.disk_radius)),
         jnp.asarray([m["seed"]], jnp.int32),
         jnp.asarray([objects.index_of(m["object"])], jnp.int32),
-        jnp.asarray([m["grid_cell"]], jnp.int32)) for m in metas]
+        jnp.asarray([m["grid_cell"]], jnp.int32), new_distractors) for m in metas]
     scenes, keys = (jax.tree.map(lambda *xs: jnp.concatenate(xs), *[p[k] for p in parts])
                     for k in (0, 1))
     return scenes, keys, [m["object"] for m in metas]

@@ -28,7 +28,8 @@ Writes JSON (with provenance). The closed-loop functions live in ``closed_loop_c
 ``--prefix-steps`` / ``--prefix-schedule`` set the policy's chunk inpainting
 (``policies.LearnedPolicy``) and ``--draws`` rolls each scene out with several flow-noise draws;
 ``--closed-loop-only`` skips the checks on demo frames (to compare such settings on one
-checkpoint).
+checkpoint). ``--demo-condition`` / ``--new-distractors`` change the demos' scenes and keep the
+target where the demo had it: robustness measured where a small policy succeeds at all.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from posa_jax.data import windows  # noqa: E402
 from posa_jax.models.policy import combine_maps  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.sim import expert as expert_lib  # noqa: E402
+from posa_jax.sim import expert as expert_lib, scene as scene_lib  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -343,6 +344,12 @@ def main(argv=None):
     ap.add_argument("--demo-scenes", action="store_true",
                     help="also roll out in the scenes of the --split episodes (train: the "
                          "scenes it was trained on)")
+    ap.add_argument("--demo-condition", default=None, choices=scene_lib.CONDITIONS,
+                    help="--demo-scenes under this condition (same target pose; its "
+                         "appearance and distractor pool)")
+    ap.add_argument("--new-distractors", type=int, default=0,
+                    help="--demo-scenes with the distractors redrawn (k >= 1: the k-th "
+                         "redraw; 0: the demos' own)")
     ap.add_argument("--replan-every", type=int, default=0,
                     help="control steps between chunks in closed loop (0: the config's)")
     ap.add_argument("--prefix-steps", type=int, default=None,
@@ -366,6 +373,11 @@ def main(argv=None):
     if a.flow_steps < 0:
         ap.error(f"--flow-steps={a.flow_steps}: give a positive number of Euler steps, or 0 "
                  f"for the checkpoint's")
+    if a.new_distractors < 0:
+        ap.error(f"--new-distractors={a.new_distractors}: give k >= 1, or 0 for the demos' own")
+    if (a.demo_condition or a.new_distractors) and not a.demo_scenes:
+        ap.error("--demo-condition and --new-distractors change the demos' scenes: add "
+                 "--demo-scenes")
     cfg, folder = E.load_checkpoint(a.checkpoint)
     env = GraspEnv(E.sim_of(cfg))
     replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
@@ -389,8 +401,11 @@ def main(argv=None):
         trials = E.make_trials(env, "basic", a.scenes, targets)
         out["closed_loop"] = closed_loop(env, pol, params, tok, trials, draws=a.draws)
     if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?
+        change = dict(condition=a.demo_condition, new_distractors=a.new_distractors or None)
+        out["demo_scene_change"] = change
         out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok,
-                                                     demo_trials(env, eps), eps, a.draws)
+                                                     demo_trials(env, eps, **change), eps,
+                                                     a.draws)
     if a.scenes > 0 and not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]
         out["expert_closed_loop"] = closed_loop(env, expert, None, tok, trials)

@@ -35,12 +35,22 @@ def tasks_from_config(gc, objects_list) -> list[tuple[str, int, int]]:
     return tasks
 
 
-def demo_scenes(prior: scene_lib.ScenePrior, seeds, targets, cells):
+def demo_scenes(prior: scene_lib.ScenePrior, seeds, targets, cells, new_distractors=None):
     """The scenes [B] of demos (seeds, target catalog ids, grid cells: [B] int), with the env
     keys [B] that reset them and the expert's keys [B]. Also how a demo's scene is rebuilt from
-    its metadata (experiments/diagnose_policy.py --demo-scenes)."""
+    its metadata (experiments/diagnose_policy.py --demo-scenes).
+
+    new_distractors: an int k >= 1 redraws each scene's distractors from the seed's key folded
+    with 3 and k (``scene.sample``'s distractor_rng): the target's pose, the appearance and the
+    env key stay the demo's. None: the demo's own distractors."""
     keys = jax.vmap(scene_lib.seed_key)(seeds)
-    scenes = jax.vmap(lambda k, t, c: scene_lib.sample(k, prior, t, c))(keys, targets, cells)
+    if new_distractors is None:
+        scenes = jax.vmap(lambda k, t, c: scene_lib.sample(k, prior, t, c))(keys, targets, cells)
+    else:
+        def redrawn(k, t, c):
+            k_d = jax.random.fold_in(jax.random.fold_in(k, 3), new_distractors)
+            return scene_lib.sample(k, prior, t, c, distractor_rng=k_d)
+        scenes = jax.vmap(redrawn)(keys, targets, cells)
     k_env = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
     k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
     return scenes, k_env, k_exp

@@ -237,14 +237,19 @@ def rects_overlap(a, b):
 
 
 def sample(rng: jax.Array, prior: ScenePrior, target: jax.Array | None = None,
-           cell: jax.Array | None = None) -> Scene:
+           cell: jax.Array | None = None, distractor_rng: jax.Array | None = None) -> Scene:
     """Samples one scene. target: catalog id (None = uniform over prior.targets); cell: grid
-    cell 0..24 (None = uniform). Pure JAX; vmap over rng (and target / cell)."""
+    cell 0..24 (None = uniform); distractor_rng: draws the distractors (objects, cells,
+    offsets, yaws) from this key instead of rng's, so the scene keeps rng's target pose,
+    colours and appearance with other distractors around it (None: rng's own). Pure JAX; vmap
+    over rng (and target / cell / distractor_rng)."""
     cat = objects.catalog_arrays()
     f_ctr, f_half = jnp.asarray(cat["foot_center"]), jnp.asarray(cat["foot_half"])
     rest_all = jnp.asarray(cat["rest_z"])
     S = prior.num_slots
     k_t, k_c, k_pose, k_d, k_bg, k_light, k_col = jax.random.split(rng, 7)
+    if distractor_rng is not None:
+        k_d = distractor_rng
     t_ids = jnp.asarray(prior.targets, jnp.int32)
     if target is None:
         target = t_ids[jax.random.randint(k_t, (), 0, t_ids.shape[0])]
