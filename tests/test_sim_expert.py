@@ -81,26 +81,43 @@ def test_scene_sampling_protocol():
     assert set(oid[:, 0].tolist()) <= set(prior.targets)
     assert (oid[:, 1:] != oid[:, :1]).all()      # distractors are other objects
     cat = objects.catalog_arrays()
-    yaw = np.asarray(scenes.yaw)
     g = np.stack(np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-1, 1, 9)), -1).reshape(-1, 2)
 
-    def rect_points(b, i):      # points filling object i's footprint rectangle, world xy
-        c, s_ = np.cos(yaw[b, i]), np.sin(yaw[b, i])
-        rot = np.array([[c, -s_], [s_, c]])
-        local = cat["foot_center"][oid[b, i]] + g * cat["foot_half"][oid[b, i]]
-        return pos[b, i, :2] + local @ rot.T
+    def assert_apart(scenes):  # no active object's footprint reaches into another's
+        pos, yaw, oid = (np.asarray(x) for x in (scenes.pos, scenes.yaw, scenes.obj_id))
 
-    def inside(p, b, j):        # strictly inside object j's footprint rectangle
-        c, s_ = np.cos(yaw[b, j]), np.sin(yaw[b, j])
-        local = (p - pos[b, j, :2]) @ np.array([[c, -s_], [s_, c]]) - cat["foot_center"][oid[b, j]]
-        return (np.abs(local) < cat["foot_half"][oid[b, j]] - 1e-6).all(-1)
+        def rect_points(b, i):      # points filling object i's footprint rectangle, world xy
+            c, s_ = np.cos(yaw[b, i]), np.sin(yaw[b, i])
+            rot = np.array([[c, -s_], [s_, c]])
+            local = cat["foot_center"][oid[b, i]] + g * cat["foot_half"][oid[b, i]]
+            return pos[b, i, :2] + local @ rot.T
 
-    for b in range(len(pos)):
-        idx = np.nonzero(act[b])[0]
-        for i in idx:
-            for j in idx:
-                if i != j:
-                    assert not inside(rect_points(b, i), b, j).any(), (b, i, j)
+        def inside(p, b, j):        # strictly inside object j's footprint rectangle
+            c, s_ = np.cos(yaw[b, j]), np.sin(yaw[b, j])
+            local = ((p - pos[b, j, :2]) @ np.array([[c, -s_], [s_, c]])
+                     - cat["foot_center"][oid[b, j]])
+            return (np.abs(local) < cat["foot_half"][oid[b, j]] - 1e-6).all(-1)
+
+        for b in range(len(pos)):
+            idx = np.nonzero(np.asarray(scenes.active)[b])[0]
+            for i in idx:
+                for j in idx:
+                    if i != j:
+                        assert not inside(rect_points(b, i), b, j).any(), (b, i, j)
+
+    assert_apart(scenes)
+    # distractor_rng: other distractors around the same target, in the same appearance
+    redraw = jax.vmap(lambda k, c: sc.sample(k, prior, None, c, jax.random.fold_in(k, 9)))(
+        keys[:16], cells[:16])
+    assert_apart(redraw)
+    for name in ("pos", "yaw", "obj_id", "active"):
+        np.testing.assert_array_equal(np.asarray(getattr(redraw, name))[:, 0],
+                                      np.asarray(getattr(scenes, name))[:16, 0])
+    for name in ("cell", "obj_rgb_jitter", "table_rgb", "light_dir", "light_intensity"):
+        np.testing.assert_array_equal(np.asarray(getattr(redraw, name)),
+                                      np.asarray(getattr(scenes, name))[:16])
+    assert (np.abs(np.asarray(redraw.pos)[:, 1:] - pos[:16, 1:]).max(-1) > 0.01).mean() > 0.5
+    assert (np.asarray(redraw.obj_id)[:, 1:] != np.asarray(redraw.obj_id)[:, :1]).all()
     # same seed, same scene; different seeds, different placements
     again = sampler(keys, cells)
     np.testing.assert_array_equal(np.asarray(again.pos), pos)
