@@ -108,8 +108,11 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     # evaluation scenes take the same closed_loop function
     mod.main(["--checkpoint", tiny_checkpoint, "--data-dir", str(data), "--split", "train",
               "--episodes", "1", "--samples", "2", "--scenes", "0", "--demo-scenes",
-              "--prefix-steps", "10", "--draws", "2", "--flow-steps", "4", "--out", str(out)])
+              "--prefix-steps", "10", "--draws", "2", "--flow-steps", "4", "--out", str(out),
+              "--demo-condition", "unseen_lighting"])
     res = json.loads(out.read_text())
+    # the demo's scene in held-out lighting (the tiny world has no distractors to redraw)
+    assert res["demo_scene_change"] == {"condition": "unseen_lighting", "new_distractors": None}
     assert res["flow_steps"] == 4
     # the closed loop inpainted 10 steps of each previous chunk, two noise draws of the scene
     assert res["prefix_steps"] == 10 and res["prefix_schedule"] == "exp"

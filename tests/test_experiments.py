@@ -242,3 +242,44 @@ def test_cpu_seed_plot_groups_runs_by_variant(tmp_path):
     src.write_text("{}")
     with pytest.raises(SystemExit, match="no 'runs' section"):
         P.main(["--results", str(src)])
+
+
+def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
+    """robustness_cpu.py with every diagnosis already on disk: no rollout runs; the counts come
+    from the diagnoses, pool over seeds, and the tables, JSON and plot are written."""
+    from experiments import robustness_cpu as R
+
+    def diag(succ, grasped, n=8, change=None):
+        return dict(commit="abc", demo_scene_change=change, demo_scenes_closed_loop=dict(
+            episodes=n, success_rate=succ / n, gripper=dict(grasped_episodes=grasped / n)))
+
+    counts = {("t_posa", "cl"): (2, 6), ("t_posa_s1", "cl"): (1, 5),
+              ("t_posa", "nd1"): (0, 3), ("t_posa_s1", "nd1"): (1, 2),
+              ("t_uniform", "cl"): (3, 7), ("t_uniform_s1", "cl"): (2, 8),
+              ("t_uniform", "nd1"): (3, 7), ("t_uniform_s1", "nd1"): (2, 7)}
+    for (run, suffix), (k, g) in counts.items():
+        (tmp_path / run).mkdir(exist_ok=True)
+        (tmp_path / f"{run}_{suffix}.json").write_text(json.dumps(diag(k, g)))
+    out = tmp_path / "res" / "rob"
+    args = ["--runs", str(tmp_path), "--data-dir", "unused", "--prefix", "t_", "--variants",
+            "posa,uniform", "--seeds", "2", "--changes", "training_scene,new_distractors",
+            "--out", str(out)]
+    assert R.main(args) == 0
+    res = json.loads((tmp_path / "res" / "rob.json").read_text())
+    assert res["runs"] == {"posa": ["t_posa", "t_posa_s1"], "uniform": ["t_uniform",
+                                                                      "t_uniform_s1"]}
+    assert res["seconds_this_call"] == {}   # nothing was rolled out
+    g = res["cells"]["grasped"]
+    assert (g["posa"]["new_distractors"]["successes"], g["posa"]["new_distractors"]["trials"]) \
+        == (5, 16)
+    assert [s["successes"] for s in g["uniform"]["training_scene"]["seeds"]] == [7, 8]
+    assert res["cells"]["success"]["posa"]["training_scene"]["successes"] == 3
+    md = (tmp_path / "res" / "rob.md").read_text()
+    assert "### grasped" in md and "new distractors" in md and "seeds 25-38" in md
+    assert (tmp_path / "res" / "rob.png").stat().st_size > 1000
+    with pytest.raises(SystemExit):
+        R.main(args[:-2] + ["--out", str(out), "--changes", "fog"])
+    assert "unknown change(s) ['fog']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        R.main(args + ["--seeds", "3"])   # no t_posa_s2
+    assert "no trained run(s) ['t_posa_s2', 't_uniform_s2']" in capsys.readouterr().err

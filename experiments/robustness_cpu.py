@@ -1,0 +1,162 @@
+"""How robust the CPU seed runs are in their own training scenes, changed around the target:
+distractors redrawn, held-out background, held-out lighting, held-out distractor objects.
+
+    python experiments/robustness_cpu.py --runs runs --data-dir runs/overfit_data \
+        [--prefix t1_] [--variants posa,uniform,no_anchor_loss] [--seeds 0,1,2] [--changes all]
+
+The CPU policies score 0% in unseen evaluation scenes, so the paper's conditions cannot tell
+them apart there. Here each run is rolled out in the scenes of its training demos (23 demos x 4
+flow-noise draws by default) with one thing changed and the target where the demo had it
+(``diagnose_policy.py --demo-scenes`` with ``--new-distractors`` / ``--demo-condition``). The
+run ``<runs>/<prefix><variant>`` is seed 0 and ``<prefix><variant>_s<k>`` seed k, as
+``paper_tables.py`` names them. A diagnosis whose JSON (``<run>_<change>.json`` beside the run)
+exists is not run again, so the command resumes. It then writes ``<out>.json``, ``<out>.md``
+(grasped and success per variant and change, pooled over the seeds with their range; ``*``
+against the first variant by the seed-aware rule of ``tables.mark_vs``) and ``<out>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [HERE, os.path.dirname(HERE)]
+
+import runs as runs_lib  # noqa: E402
+import tables  # noqa: E402
+from posa_jax import viz  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
+
+# change -> (file suffix, diagnose_policy arguments)
+CHANGES = {
+    "training_scene": ("cl", []),
+    "new_distractors": ("nd1", ["--new-distractors", "1"]),
+    "unseen_background": ("bg", ["--demo-condition", "unseen_background"]),
+    "unseen_lighting": ("li", ["--demo-condition", "unseen_lighting"]),
+    "unseen_distractors": ("dis", ["--demo-condition", "distractors", "--new-distractors", "1"]),
+}
+MEASURES = ("grasped", "success")
+
+
+def counts(diag: dict) -> dict:
+    """{measure: (count, episodes)} of one diagnose_policy JSON's demo-scene closed loop."""
+    loop = diag["demo_scenes_closed_loop"]
+    n = int(loop["episodes"])
+    return {"success": (round(loop["success_rate"] * n), n),
+            "grasped": (round(loop["gripper"]["grasped_episodes"] * n), n)}
+
+
+def cells(diags: dict, groups: dict, changes, measure: str) -> dict:
+    """{variant: {change: cell pooled over the variant's runs, per-seed cells under 'seeds'}}
+    for the runs and changes whose diagnosis is in ``diags[(run, change)]``."""
+    out = {}
+    for variant, names in groups.items():
+        out[variant] = {}
+        for ch in changes:
+            if not all((r, ch) in diags for r in names):
+                continue
+            seeds = [dict(tables.pooled([dict(zip(("successes", "trials"),
+                                                  counts(diags[r, ch])[measure]))]), run=r)
+                     for r in names]
+            out[variant][ch] = dict(tables.pooled(seeds), seeds=seeds)
+    return out
+
+
+def diagnose(run_dir: str, data_dir: str, extra, out: str, episodes: int, draws: int) -> float:
+    """One ``diagnose_policy.py`` closed loop in the run's demo scenes; returns its seconds."""
+    cmd = [sys.executable, os.path.join(HERE, "diagnose_policy.py"), "--checkpoint", run_dir,
+           "--data-dir", data_dir, "--split", "train", "--episodes", str(episodes),
+           "--scenes", "0", "--demo-scenes", "--draws", str(draws), "--closed-loop-only",
+           *extra, "--out", out]
+    t0 = time.time()
+    with open(os.path.splitext(out)[0] + ".log", "w") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+    if rc:
+        raise SystemExit(f"diagnose_policy failed (rc {rc}) for {run_dir}: see "
+                         f"{os.path.splitext(out)[0]}.log")
+    return time.time() - t0
+
+
+def plot(per_measure: dict, changes, path: str, seed_names) -> None:
+    """One panel per (measure, change), the variants side by side (``viz.seed_spread``)."""
+    plt = viz._agg()
+    fig, axes = plt.subplots(len(per_measure), len(changes), squeeze=False,
+                             figsize=(2.6 * len(changes), 3.0 * len(per_measure)))
+    for row, (measure, by_variant) in zip(axes, per_measure.items()):
+        for ax, ch in zip(row, changes):
+            cs = {v: c[ch] for v, c in by_variant.items() if ch in c}
+            viz.seed_spread(cs, None, ax=ax, title=f"{measure}: {ch.replace('_', ' ')}",
+                            ylabel="rate", seed_names=seed_names)
+            ax.set_ylim(0, 1)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", required=True, help="folder of the trained runs")
+    ap.add_argument("--data-dir", required=True, help="the runs' training data")
+    ap.add_argument("--prefix", default="t1_")
+    ap.add_argument("--variants", default="posa,uniform,no_anchor_loss")
+    ap.add_argument("--seeds", default="0,1,2", help="a count or a comma list")
+    ap.add_argument("--changes", default="all", help=f"comma list of {', '.join(CHANGES)}")
+    ap.add_argument("--episodes", type=int, default=23, help="training demos rolled out")
+    ap.add_argument("--draws", type=int, default=4, help="flow-noise draws per demo scene")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "robustness_cpu"))
+    a = ap.parse_args(argv)
+    changes = list(CHANGES) if a.changes == "all" else a.changes.split(",")
+    bad = [c for c in changes if c not in CHANGES]
+    if bad:
+        ap.error(f"unknown change(s) {bad}; valid: {', '.join(CHANGES)} or all")
+    try:
+        seeds = runs_lib.parse_seeds(a.seeds)
+    except ValueError as e:
+        ap.error(str(e))
+    variants = a.variants.split(",")
+    named = runs_lib.seeded({a.prefix + v: {} for v in variants}, seeds)[1]  # its naming rule
+    groups = dict(zip(variants, named.values()))
+    missing = [r for rs in groups.values() for r in rs
+               if not os.path.isdir(os.path.join(a.runs, r))]
+    if missing:
+        ap.error(f"no trained run(s) {missing} under {a.runs}: train them first "
+                 f"(experiments/paper_tables.py names them so) or pass --variants / --seeds")
+    diags, seconds = {}, {}
+    todo = [(r, ch) for rs in groups.values() for r in rs for ch in changes]
+    for i, (r, ch) in enumerate(todo):
+        path = os.path.join(a.runs, f"{r}_{CHANGES[ch][0]}.json")
+        if not os.path.exists(path):
+            print(f"[{i + 1}/{len(todo)}] {r}: {ch} ...", flush=True)
+            seconds[f"{r}/{ch}"] = round(diagnose(os.path.join(a.runs, r), a.data_dir,
+                                                  CHANGES[ch][1], path, a.episodes, a.draws))
+        diags[r, ch] = json.load(open(path))
+    per_measure = {m: cells(diags, groups, changes, m) for m in MEASURES}
+    payload = dict(
+        provenance(), what="CPU seed runs in their training scenes, changed around the target",
+        runs=groups, changes={c: CHANGES[c][1] for c in changes},
+        episodes_per_run=a.episodes * a.draws, seconds_this_call=seconds,
+        diagnosed_at={f"{r}/{ch}": d.get("commit") for (r, ch), d in diags.items()},
+        scene_change={f"{r}/{ch}": d.get("demo_scene_change") for (r, ch), d in diags.items()},
+        cells=per_measure,
+        closest_to_grasp_point_m={f"{r}/{ch}": d["demo_scenes_closed_loop"].get(
+            "closest_to_grasp_point_m") for (r, ch), d in diags.items()})
+    md = "\n\n".join(tables.success_table(
+        dict(policies=per_measure[m]), columns=changes, average=False,
+        title=f"{m} (of the episodes), pooled over seeds; * against {next(iter(groups))}")
+        for m in MEASURES) + "\n"
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    jp, mp = tables.write_outputs(os.path.dirname(os.path.abspath(a.out)),
+                                  os.path.basename(a.out), payload, md)
+    plot(per_measure, changes, a.out + ".png", [f"seed {s}" for s in seeds])
+    print(md)
+    print(f"wrote {jp}, {mp}, {a.out}.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
