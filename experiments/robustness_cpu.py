@@ -127,7 +127,7 @@ def main(argv=None) -> int:
         ap.error(f"no trained run(s) {missing} under {a.runs}: train them first "
                  f"(experiments/paper_tables.py names them so) or pass --variants / --seeds")
     diags, seconds = {}, {}
-    todo = [(r, ch) for rs in groups.values() for r in rs for ch in changes]
+    todo = [(r, ch) for ch in changes for rs in groups.values() for r in rs]  # change by change
     for i, (r, ch) in enumerate(todo):
         path = os.path.join(a.runs, f"{r}_{CHANGES[ch][0]}.json")
         if not os.path.exists(path):
