@@ -35,6 +35,7 @@ target where the demo had it: robustness measured where a small policy succeeds 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -267,6 +268,24 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _first_images(env):
+    """jit fn(env keys [B], scenes [B]) -> the images [B, 2, H, W, 3] right after reset."""
+    return jax.jit(lambda k, s: policies.observe_batch(env, jax.vmap(env.reset)(k, s))["images"])
+
+
+def first_frame_anchors(env, pol, fn, tok, trials, episodes) -> dict:
+    """``anchor_quality`` on the first image of a rollout from each of ``trials`` (the
+    episodes' own scenes, maybe changed: ``demo_trials``) against the demo's targets at t = 0,
+    which hold while the target stays where the demo had it (the grasp point, the home pose):
+    does the task map still find the target among new distractors or in another look?"""
+    scenes, keys = trials[:2]
+    imgs = np.asarray(_first_images(env)(keys, scenes))   # [B, 2, H, W, 3]
+    firsts = [dict(ep, head_image=imgs[b, :1], wrist_image=imgs[b, 1:], action=ep["action"][:1])
+              for b, ep in enumerate(episodes)]
+    return anchor_quality(pol, fn, tok, firsts, pol.model.config.model.refine)
+
+
 def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16),
                    tcp_height=None) -> dict:
     """Offline, at frames ``offsets`` steps from each demo's first close command c: the
@@ -403,9 +422,9 @@ def main(argv=None):
     if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?
         change = dict(condition=a.demo_condition, new_distractors=a.new_distractors or None)
         out["demo_scene_change"] = change
-        out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok,
-                                                     demo_trials(env, eps, **change), eps,
-                                                     a.draws)
+        trials = demo_trials(env, eps, **change)
+        out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok, trials, eps, a.draws)
+        out["demo_scenes_anchors"] = first_frame_anchors(env, pol, fn, tok, trials, eps)
     if a.scenes > 0 and not a.no_expert:
         expert = E.resolve_policy("expert", env, replan)[1]
         out["expert_closed_loop"] = closed_loop(env, expert, None, tok, trials)

@@ -18,6 +18,7 @@ against the first variant by the seed-aware rule of ``tables.mark_vs``) and ``<o
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
@@ -32,15 +33,17 @@ import tables  # noqa: E402
 from posa_jax import viz  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 
-# change -> (file suffix, diagnose_policy arguments)
+# change -> (file suffix, demo_trials keywords: the demo's scene under another condition and / or
+# with its distractors redrawn)
 CHANGES = {
-    "training_scene": ("cl", []),
-    "new_distractors": ("nd1", ["--new-distractors", "1"]),
-    "unseen_background": ("bg", ["--demo-condition", "unseen_background"]),
-    "unseen_lighting": ("li", ["--demo-condition", "unseen_lighting"]),
-    "unseen_distractors": ("dis", ["--demo-condition", "distractors", "--new-distractors", "1"]),
+    "training_scene": ("cl", {}),
+    "new_distractors": ("nd1", dict(new_distractors=1)),
+    "unseen_background": ("bg", dict(condition="unseen_background")),
+    "unseen_lighting": ("li", dict(condition="unseen_lighting")),
+    "unseen_distractors": ("dis", dict(condition="distractors", new_distractors=1)),
 }
 MEASURES = ("grasped", "success")
+TASK_HITS = "task map on the grasp point at t = 0"
 
 
 def counts(diag: dict) -> dict:
@@ -67,12 +70,20 @@ def cells(diags: dict, groups: dict, changes, measure: str) -> dict:
     return out
 
 
-def diagnose(run_dir: str, data_dir: str, extra, out: str, episodes: int, draws: int) -> float:
+def cli_args(change: dict) -> list:
+    """``demo_trials`` keywords -> the ``diagnose_policy.py`` arguments that ask for them."""
+    return ((["--demo-condition", change["condition"]] if "condition" in change else [])
+            + (["--new-distractors", str(change["new_distractors"])]
+               if "new_distractors" in change else []))
+
+
+def diagnose(run_dir: str, data_dir: str, change: dict, out: str, episodes: int,
+             draws: int) -> float:
     """One ``diagnose_policy.py`` closed loop in the run's demo scenes; returns its seconds."""
     cmd = [sys.executable, os.path.join(HERE, "diagnose_policy.py"), "--checkpoint", run_dir,
            "--data-dir", data_dir, "--split", "train", "--episodes", str(episodes),
            "--scenes", "0", "--demo-scenes", "--draws", str(draws), "--closed-loop-only",
-           *extra, "--out", out]
+           *cli_args(change), "--out", out]
     t0 = time.time()
     with open(os.path.splitext(out)[0] + ".log", "w") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
@@ -80,6 +91,68 @@ def diagnose(run_dir: str, data_dir: str, extra, out: str, episodes: int, draws:
         raise SystemExit(f"diagnose_policy failed (rc {rc}) for {run_dir}: see "
                          f"{os.path.splitext(out)[0]}.log")
     return time.time() - t0
+
+
+def first_frame_anchors(run_dir: str, data_dir: str, changes: dict, episodes: int) -> dict:
+    """{change: ``diagnose_policy.first_frame_anchors``} of one run, in this process: for
+    diagnoses written before ``diagnose_policy.py`` recorded them (``demo_scenes_anchors``)."""
+    import diagnose_policy as D
+    from posa_jax import evaluate as E
+    from posa_jax.data import rlds
+    cfg, folder = E.load_checkpoint(run_dir)
+    env = _env(json.dumps(E.sim_of(cfg).to_dict(), sort_keys=True))
+    pol, params, tok = E.build_learned(cfg, folder, env,
+                                       int(cfg.get("eval", {}).get("replan_every", 10)))
+    ds = rlds.load_dataset(data_dir, cfg.data.name, "train")
+    eps = [ds[i] for i in range(min(episodes, len(ds)))]
+    fn = D.chunk_fn(pol, params)
+    return {name: D.first_frame_anchors(env, pol, fn, tok, D.demo_trials(env, eps, **kw), eps)
+            for name, kw in changes.items()}
+
+
+@functools.lru_cache(maxsize=None)
+def _env(sim_json: str):
+    """One GraspEnv per world, so its compiled first render serves every run in that world."""
+    import ml_collections
+    from posa_jax.sim.env import GraspEnv
+    return GraspEnv(ml_collections.ConfigDict(json.loads(sim_json)))
+
+
+def task_hits(anchors: dict, groups: dict, changes) -> dict:
+    """{variant: {change: pooled task-map hits at t = 0, per-seed cells}}: how often the task
+    map's peak lies within 1.5 patches of the grasp point (``anchor_scores``' hit rate), over
+    the (first frame, camera) pairs where the grasp point is in view."""
+    out = {}
+    for variant, names in groups.items():
+        out[variant] = {}
+        for ch in changes:
+            got = [anchors.get((r, ch), {}).get("task") for r in names]
+            if not all(g and g.get("pairs") for g in got):
+                continue
+            seeds = [dict(tables.pooled([dict(trials=g["pairs"],
+                                              successes=round(g["hit_rate"] * g["pairs"]))]),
+                          run=r) for g, r in zip(got, names)]
+            out[variant][ch] = dict(tables.pooled(seeds), seeds=seeds)
+    return out
+
+
+def gather_anchors(diags: dict, groups: dict, changes, runs_dir: str, data_dir: str,
+                   episodes: int, compute: bool = True) -> dict:
+    """{(run, change): first-frame anchor scores}: from the diagnoses that recorded them, else
+    from ``<run>_first_frame_anchors.json`` beside the run, else (``compute``) worked out here
+    and added to that file."""
+    out = {k: d["demo_scenes_anchors"] for k, d in diags.items() if "demo_scenes_anchors" in d}
+    for r in [r for rs in groups.values() for r in rs]:
+        path = os.path.join(runs_dir, f"{r}_first_frame_anchors.json")
+        have = json.load(open(path)) if os.path.exists(path) else {}
+        todo = {c: CHANGES[c][1] for c in changes if (r, c) not in out and c not in have}
+        if todo and compute:
+            print(f"{r}: first-frame anchor maps, {', '.join(todo)}", flush=True)
+            have.update(first_frame_anchors(os.path.join(runs_dir, r), data_dir, todo, episodes))
+            with open(path, "w") as f:
+                json.dump(have, f, indent=1)
+        out.update({(r, c): v for c, v in have.items() if (r, c) not in out and c in changes})
+    return out
 
 
 def plot(per_measure: dict, changes, path: str, seed_names) -> None:
@@ -108,6 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--changes", default="all", help=f"comma list of {', '.join(CHANGES)}")
     ap.add_argument("--episodes", type=int, default=23, help="training demos rolled out")
     ap.add_argument("--draws", type=int, default=4, help="flow-noise draws per demo scene")
+    ap.add_argument("--no-anchors", dest="anchors", action="store_false",
+                    help="skip the first-frame anchor maps of diagnoses that lack them")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "robustness_cpu"))
     a = ap.parse_args(argv)
     changes = list(CHANGES) if a.changes == "all" else a.changes.split(",")
@@ -135,7 +210,12 @@ def main(argv=None) -> int:
             seconds[f"{r}/{ch}"] = round(diagnose(os.path.join(a.runs, r), a.data_dir,
                                                   CHANGES[ch][1], path, a.episodes, a.draws))
         diags[r, ch] = json.load(open(path))
+    anchors = gather_anchors(diags, groups, changes, a.runs, a.data_dir, a.episodes,
+                             compute=a.anchors)
     per_measure = {m: cells(diags, groups, changes, m) for m in MEASURES}
+    hits = task_hits(anchors, groups, changes)
+    if any(hits.values()):
+        per_measure[TASK_HITS] = hits
     payload = dict(
         provenance(), what="CPU seed runs in their training scenes, changed around the target",
         runs=groups, changes={c: CHANGES[c][1] for c in changes},
@@ -144,11 +224,14 @@ def main(argv=None) -> int:
         scene_change={f"{r}/{ch}": d.get("demo_scene_change") for (r, ch), d in diags.items()},
         cells=per_measure,
         closest_to_grasp_point_m={f"{r}/{ch}": d["demo_scenes_closed_loop"].get(
-            "closest_to_grasp_point_m") for (r, ch), d in diags.items()})
+            "closest_to_grasp_point_m") for (r, ch), d in diags.items()},
+        first_frame_anchors={f"{r}/{ch}": v for (r, ch), v in anchors.items()})
+    of = {m: "of the episodes" for m in MEASURES}
+    of[TASK_HITS] = "of the first frames x cameras with the grasp point in view"
     md = "\n\n".join(tables.success_table(
-        dict(policies=per_measure[m]), columns=changes, average=False,
-        title=f"{m} (of the episodes), pooled over seeds; * against {next(iter(groups))}")
-        for m in MEASURES) + "\n"
+        dict(policies=cs), columns=changes, average=False,
+        title=f"{m} ({of[m]}), pooled over seeds; * against {next(iter(groups))}")
+        for m, cs in per_measure.items()) + "\n"
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     jp, mp = tables.write_outputs(os.path.dirname(os.path.abspath(a.out)),
                                   os.path.basename(a.out), payload, md)

@@ -251,7 +251,8 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
 
     def diag(succ, grasped, n=8, change=None):
         return dict(commit="abc", demo_scene_change=change, demo_scenes_closed_loop=dict(
-            episodes=n, success_rate=succ / n, gripper=dict(grasped_episodes=grasped / n)))
+            episodes=n, success_rate=succ / n, gripper=dict(grasped_episodes=grasped / n)),
+            demo_scenes_anchors=dict(task=dict(pairs=4, hit_rate=grasped / 8)))
 
     counts = {("t_posa", "cl"): (2, 6), ("t_posa_s1", "cl"): (1, 5),
               ("t_posa", "nd1"): (0, 3), ("t_posa_s1", "nd1"): (1, 2),
@@ -259,7 +260,13 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
               ("t_uniform", "nd1"): (3, 7), ("t_uniform_s1", "nd1"): (2, 7)}
     for (run, suffix), (k, g) in counts.items():
         (tmp_path / run).mkdir(exist_ok=True)
-        (tmp_path / f"{run}_{suffix}.json").write_text(json.dumps(diag(k, g)))
+        d = diag(k, g)
+        if run == "t_uniform_s1":  # a diagnosis from before the anchors were recorded
+            (tmp_path / f"{run}_first_frame_anchors.json").write_text(json.dumps(
+                {"training_scene": d["demo_scenes_anchors"], "new_distractors": dict(
+                    task=dict(pairs=4, hit_rate=0.25))}))
+            del d["demo_scenes_anchors"]
+        (tmp_path / f"{run}_{suffix}.json").write_text(json.dumps(d))
     out = tmp_path / "res" / "rob"
     args = ["--runs", str(tmp_path), "--data-dir", "unused", "--prefix", "t_", "--variants",
             "posa,uniform", "--seeds", "2", "--changes", "training_scene,new_distractors",
@@ -274,6 +281,8 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
         == (5, 16)
     assert [s["successes"] for s in g["uniform"]["training_scene"]["seeds"]] == [7, 8]
     assert res["cells"]["success"]["posa"]["training_scene"]["successes"] == 3
+    hits = res["cells"][R.TASK_HITS]["uniform"]["new_distractors"]
+    assert [s["successes"] for s in hits["seeds"]] == [4, 1] and hits["trials"] == 8
     md = (tmp_path / "res" / "rob.md").read_text()
     assert "### grasped" in md and "new distractors" in md and "seeds 25-38" in md
     assert (tmp_path / "res" / "rob.png").stat().st_size > 1000
