@@ -109,6 +109,25 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
                     else None)))
 
 
+def close_nearest(grip, ee, obj_xy, active, ended, reach: float = 0.05) -> dict:
+    """Where each episode's first close command came (grip [T, B] 0/1 commands and ee [T, B, 3]
+    after each step, ended [B] steps run): the object nearest the TCP in xy there among the
+    scene's placed ones (obj_xy [B, S, 2] initial positions, active [B, S]; slot 0 the
+    target). Counts of first closes within ``reach`` of the target, within it of a
+    distractor (and not nearer the target), and near neither: a policy drawn to a distractor
+    closes on it, a lost one closes on nothing."""
+    grip = (np.asarray(grip) > 0.5) & (np.arange(len(grip))[:, None] < np.asarray(ended)[None])
+    out = dict(closes=0, target=0, distractor=0, neither=0)
+    for b in np.flatnonzero(grip.any(0)):
+        t = int(np.argmax(grip[:, b]))
+        d = np.linalg.norm(np.asarray(obj_xy)[b] - np.asarray(ee)[t, b, :2], axis=-1)
+        d = np.where(np.asarray(active)[b], d, np.inf)
+        j = int(np.argmin(d))
+        out["closes"] += 1
+        out["neither" if d[j] > reach else "target" if j == 0 else "distractor"] += 1
+    return out
+
+
 def tcp_position_fn(num_slots: int):
     """q [N, 7] arm joints -> TCP position [N, 3] (m), by MuJoCo C forward kinematics of the
     world's arm (the same for every scene)."""
@@ -251,7 +270,8 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
     when the scenes were rebuilt right; another seed: ~200), and ``post_grasp``
     (``post_grasp_plans``: did the chunk planned after each grasp lift, split by whether the
     object is held as the demo held it) and ``close_height`` (``close_heights``: how high the
-    first close came, against the demo's)."""
+    first close came, against the demo's). Always: ``close_nearest``, which object the first
+    close came at (the target, a distractor or neither)."""
     sc, keys, names = trials[:3]
     if draws > 1:
         sc, keys = (jax.tree.map(lambda x: jnp.concatenate([x] * draws), v) for v in (sc, keys))
@@ -270,6 +290,8 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
     out["gripper"] = gripper_events(traj["grip"], traj["opening"], m["steps_run"],
                                     int(getattr(pol, "k", 1)), ee_z=ee[..., 2],
                                     lift=float(env.cfg.lift_height))
+    out["close_nearest"] = close_nearest(traj["grip"], ee, np.asarray(sc.pos)[..., :2],
+                                         np.asarray(sc.active), m["steps_run"])
     if demos is not None:
         seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
         demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)

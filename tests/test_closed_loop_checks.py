@@ -149,6 +149,26 @@ def test_tcp_height_and_demo_hold_opening():
     assert clc.demo_hold_opening({"action": act * 0, "state": state}) is None
 
 
+def test_close_nearest_closed_form():
+    """Episode 0 closes at step 2 over the target (slot 0), episode 1 at step 1 over a
+    distractor, episode 2 over an object that is parked (inactive), so near neither, episode 3
+    never closes, episode 4 only after it ended."""
+    t_len, b = 4, 5
+    grip = np.zeros((t_len, b))
+    grip[2:, 0] = grip[1:, 1] = grip[3:, 2] = grip[3:, 4] = 1
+    ee = np.zeros((t_len, b, 3))
+    ee[2, 0, :2] = [0.31, 0.0]    # 1 cm from the target
+    ee[1, 1, :2] = [0.52, 0.1]    # 2 cm from the distractor at (0.5, 0.1)
+    ee[3, 2, :2] = [0.0, -0.3]    # on the parked slot
+    xy = np.tile(np.array([[0.3, 0.0], [0.5, 0.1], [0.0, -0.3]]), (b, 1, 1))
+    active = np.tile([True, True, False], (b, 1))
+    out = clc.close_nearest(grip, ee, xy, active, np.array([4, 4, 4, 4, 3]))
+    assert out == dict(closes=3, target=1, distractor=1, neither=1)
+    # nearer the target than the distractor, both within reach: the target
+    ee[1, 1, :2] = [0.38, 0.04]   # 8.9 cm from the target, 13.4 from the distractor
+    assert clc.close_nearest(grip, ee, xy, active, np.full(b, 4), reach=0.2)["distractor"] == 0
+
+
 def test_demo_scenes_are_rebuilt_from_metadata():
     """``demo_trials`` rebuilds each demo's scene and env key from its metadata as the
     generator built them (``generate.demo_scenes``), conditions mixed and the episodes' order

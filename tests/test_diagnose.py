@@ -138,6 +138,8 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert loop["closest_to_grasp_point_m"] > 0 and set(loop["ee_from_demo_m"]) == {
         "5", "10", "30", "60"} and min(loop["ee_from_demo_m"].values()) >= 0
     assert 0 <= loop["gripper"]["closed_episodes"] <= 1
+    near = loop["close_nearest"]
+    assert near["closes"] == near["target"] + near["distractor"] + near["neither"] <= 2
     assert set(loop["post_grasp"]) >= {"grasps", "held_as_demo", "held_otherwise"}
     assert set(loop["close_height"]) >= {"closes", "tcp_above_demo_mm", "successful", "failed"}
     assert set(res["gripper_timing"]) == {"close_step_late_by", "starts_closed_after_close",
