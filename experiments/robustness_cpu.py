@@ -42,7 +42,8 @@ CHANGES = {
     "unseen_lighting": ("li", dict(condition="unseen_lighting")),
     "unseen_distractors": ("dis", dict(condition="distractors", new_distractors=1)),
 }
-MEASURES = ("grasped", "success")
+ON_DISTRACTOR = "first close at a distractor"
+MEASURES = ("grasped", "success", ON_DISTRACTOR)
 TASK_HITS = "task map on the grasp point at t = 0"
 
 
@@ -50,8 +51,12 @@ def counts(diag: dict) -> dict:
     """{measure: (count, episodes)} of one diagnose_policy JSON's demo-scene closed loop."""
     loop = diag["demo_scenes_closed_loop"]
     n = int(loop["episodes"])
-    return {"success": (round(loop["success_rate"] * n), n),
-            "grasped": (round(loop["gripper"]["grasped_episodes"] * n), n)}
+    out = {"success": (round(loop["success_rate"] * n), n),
+           "grasped": (round(loop["gripper"]["grasped_episodes"] * n), n)}
+    near = loop.get("close_nearest")   # diagnoses from before it was recorded lack it
+    if near and near["closes"]:
+        out[ON_DISTRACTOR] = (near["distractor"], near["closes"])
+    return out
 
 
 def cells(diags: dict, groups: dict, changes, measure: str) -> dict:
@@ -61,7 +66,7 @@ def cells(diags: dict, groups: dict, changes, measure: str) -> dict:
     for variant, names in groups.items():
         out[variant] = {}
         for ch in changes:
-            if not all((r, ch) in diags for r in names):
+            if not all((r, ch) in diags and measure in counts(diags[r, ch]) for r in names):
                 continue
             seeds = [dict(tables.pooled([dict(zip(("successes", "trials"),
                                                   counts(diags[r, ch])[measure]))]), run=r)
@@ -163,6 +168,9 @@ def plot(per_measure: dict, changes, path: str, seed_names) -> None:
     for row, (measure, by_variant) in zip(axes, per_measure.items()):
         for ax, ch in zip(row, changes):
             cs = {v: c[ch] for v, c in by_variant.items() if ch in c}
+            if not cs:   # not recorded for this change
+                ax.axis("off")
+                continue
             viz.seed_spread(cs, None, ax=ax, title=f"{measure}: {ch.replace('_', ' ')}",
                             ylabel="rate", seed_names=seed_names)
             ax.set_ylim(0, 1)
@@ -213,6 +221,7 @@ def main(argv=None) -> int:
     anchors = gather_anchors(diags, groups, changes, a.runs, a.data_dir, a.episodes,
                              compute=a.anchors)
     per_measure = {m: cells(diags, groups, changes, m) for m in MEASURES}
+    per_measure = {m: cs for m, cs in per_measure.items() if any(cs.values())}
     hits = task_hits(anchors, groups, changes)
     if any(hits.values()):
         per_measure[TASK_HITS] = hits
@@ -227,6 +236,7 @@ def main(argv=None) -> int:
             "closest_to_grasp_point_m") for (r, ch), d in diags.items()},
         first_frame_anchors={f"{r}/{ch}": v for (r, ch), v in anchors.items()})
     of = {m: "of the episodes" for m in MEASURES}
+    of[ON_DISTRACTOR] = "of the episodes that closed"
     of[TASK_HITS] = "of the first frames x cameras with the grasp point in view"
     md = "\n\n".join(tables.success_table(
         dict(policies=cs), columns=changes, average=False,

@@ -254,13 +254,18 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
             episodes=n, success_rate=succ / n, gripper=dict(grasped_episodes=grasped / n)),
             demo_scenes_anchors=dict(task=dict(pairs=4, hit_rate=grasped / 8)))
 
+    def near(d, on_distractor, closes=4):
+        d["demo_scenes_closed_loop"]["close_nearest"] = dict(
+            closes=closes, target=closes - on_distractor, distractor=on_distractor, neither=0)
+        return d
+
     counts = {("t_posa", "cl"): (2, 6), ("t_posa_s1", "cl"): (1, 5),
               ("t_posa", "nd1"): (0, 3), ("t_posa_s1", "nd1"): (1, 2),
               ("t_uniform", "cl"): (3, 7), ("t_uniform_s1", "cl"): (2, 8),
               ("t_uniform", "nd1"): (3, 7), ("t_uniform_s1", "nd1"): (2, 7)}
     for (run, suffix), (k, g) in counts.items():
         (tmp_path / run).mkdir(exist_ok=True)
-        d = diag(k, g)
+        d = near(diag(k, g), k) if suffix == "nd1" else diag(k, g)
         if run == "t_uniform_s1":  # a diagnosis from before the anchors were recorded
             (tmp_path / f"{run}_first_frame_anchors.json").write_text(json.dumps(
                 {"training_scene": d["demo_scenes_anchors"], "new_distractors": dict(
@@ -281,6 +286,9 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
         == (5, 16)
     assert [s["successes"] for s in g["uniform"]["training_scene"]["seeds"]] == [7, 8]
     assert res["cells"]["success"]["posa"]["training_scene"]["successes"] == 3
+    on = res["cells"][R.ON_DISTRACTOR]   # only where every seed's diagnosis recorded it
+    assert list(on["posa"]) == ["new_distractors"] and on["posa"]["new_distractors"][
+        "successes"] == 1 and on["uniform"]["new_distractors"]["trials"] == 8
     hits = res["cells"][R.TASK_HITS]["uniform"]["new_distractors"]
     assert [s["successes"] for s in hits["seeds"]] == [4, 1] and hits["trials"] == 8
     md = (tmp_path / "res" / "rob.md").read_text()
