@@ -109,19 +109,26 @@ def gripper_events(grip: np.ndarray, opening: np.ndarray, ended: np.ndarray, rep
                     else None)))
 
 
-def close_nearest(grip, ee, obj_xy, active, ended, reach: float = 0.05) -> dict:
+def close_nearest(grip, ee, scenes, ended, reach: float = 0.02) -> dict:
     """Where each episode's first close command came (grip [T, B] 0/1 commands and ee [T, B, 3]
-    after each step, ended [B] steps run): the object nearest the TCP in xy there among the
-    scene's placed ones (obj_xy [B, S, 2] initial positions, active [B, S]; slot 0 the
-    target). Counts of first closes within ``reach`` of the target, within it of a
-    distractor (and not nearer the target), and near neither: a policy drawn to a distractor
-    closes on it, a lost one closes on nothing."""
+    after each step, ended [B] steps run): the object whose footprint rectangle
+    (``scene.footprint`` of the catalog's, at the scene's initial poses; ``scenes`` [B]) lies
+    nearest the TCP in xy, among the placed ones (slot 0 the target). Counts of first closes
+    within ``reach`` of the target's footprint, within it of a distractor's (and not nearer the
+    target's), and near neither: a policy drawn to a distractor closes on it, a lost one on
+    nothing. Objects pushed before the close are judged where they started."""
+    cat = objects.catalog_arrays()
+    ids = np.asarray(scenes.obj_id)
+    ctr, u, v, half = (np.asarray(x) for x in scene_lib.footprint(
+        np.asarray(scenes.pos)[..., :2], np.asarray(scenes.yaw), cat["foot_center"][ids],
+        cat["foot_half"][ids]))                                          # [B, S, 2] each
     grip = (np.asarray(grip) > 0.5) & (np.arange(len(grip))[:, None] < np.asarray(ended)[None])
     out = dict(closes=0, target=0, distractor=0, neither=0)
     for b in np.flatnonzero(grip.any(0)):
-        t = int(np.argmax(grip[:, b]))
-        d = np.linalg.norm(np.asarray(obj_xy)[b] - np.asarray(ee)[t, b, :2], axis=-1)
-        d = np.where(np.asarray(active)[b], d, np.inf)
+        rel = np.asarray(ee)[int(np.argmax(grip[:, b])), b, :2] - ctr[b]   # [S, 2]
+        local = np.stack([(rel * u[b]).sum(-1), (rel * v[b]).sum(-1)], -1)
+        d = np.linalg.norm(np.maximum(np.abs(local) - half[b], 0.0), axis=-1)
+        d = np.where(np.asarray(scenes.active)[b], d, np.inf)
         j = int(np.argmin(d))
         out["closes"] += 1
         out["neither" if d[j] > reach else "target" if j == 0 else "distractor"] += 1
@@ -290,8 +297,7 @@ def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> di
     out["gripper"] = gripper_events(traj["grip"], traj["opening"], m["steps_run"],
                                     int(getattr(pol, "k", 1)), ee_z=ee[..., 2],
                                     lift=float(env.cfg.lift_height))
-    out["close_nearest"] = close_nearest(traj["grip"], ee, np.asarray(sc.pos)[..., :2],
-                                         np.asarray(sc.active), m["steps_run"])
+    out["close_nearest"] = close_nearest(traj["grip"], ee, sc, m["steps_run"])
     if demos is not None:
         seen = np.asarray(traj["images"])[0, :, 0].astype(np.int32)     # [B, H, W, 3] at t = 0
         demo = np.stack([ep["head_image"][0] for ep in demos]).astype(np.int32)

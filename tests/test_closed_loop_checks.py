@@ -150,23 +150,32 @@ def test_tcp_height_and_demo_hold_opening():
 
 
 def test_close_nearest_closed_form():
-    """Episode 0 closes at step 2 over the target (slot 0), episode 1 at step 1 over a
-    distractor, episode 2 over an object that is parked (inactive), so near neither, episode 3
-    never closes, episode 4 only after it ended."""
+    """Footprints of the bread (slot 0, half 7.5 x 3.4 cm) at the origin along x and of the
+    water bottle (round, half 2.7 cm) at (0.3, 0), both placed; a parked slot at (0, -0.3).
+    Episode 0 closes at step 2 over the bread's end (6 cm along its long axis: inside its
+    footprint), episode 1 at step 1 1 cm outside the bottle's, episode 2 over the parked slot
+    (near neither), episode 3 never closes, episode 4 only after it ended."""
+    import types
+    from posa_jax.sim import objects
     t_len, b = 4, 5
     grip = np.zeros((t_len, b))
     grip[2:, 0] = grip[1:, 1] = grip[3:, 2] = grip[3:, 4] = 1
     ee = np.zeros((t_len, b, 3))
-    ee[2, 0, :2] = [0.31, 0.0]    # 1 cm from the target
-    ee[1, 1, :2] = [0.52, 0.1]    # 2 cm from the distractor at (0.5, 0.1)
-    ee[3, 2, :2] = [0.0, -0.3]    # on the parked slot
-    xy = np.tile(np.array([[0.3, 0.0], [0.5, 0.1], [0.0, -0.3]]), (b, 1, 1))
-    active = np.tile([True, True, False], (b, 1))
-    out = clc.close_nearest(grip, ee, xy, active, np.array([4, 4, 4, 4, 3]))
+    ee[2, 0, :2] = [0.06, 0.0]
+    ee[1, 1, :2] = [0.3, 0.037]
+    ee[3, 2, :2] = [0.0, -0.3]
+    ids = [objects.index_of("bread"), objects.index_of("water_bottle"), 0]
+    scenes = types.SimpleNamespace(
+        obj_id=np.tile(ids, (b, 1)), yaw=np.zeros((b, 3)), active=np.tile([True, True, False],
+                                                                          (b, 1)),
+        pos=np.tile(np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, -0.3, 0.0]]), (b, 1, 1)))
+    ended = np.array([4, 4, 4, 4, 3])
+    out = clc.close_nearest(grip, ee, scenes, ended)
     assert out == dict(closes=3, target=1, distractor=1, neither=1)
-    # nearer the target than the distractor, both within reach: the target
-    ee[1, 1, :2] = [0.38, 0.04]   # 8.9 cm from the target, 13.4 from the distractor
-    assert clc.close_nearest(grip, ee, xy, active, np.full(b, 4), reach=0.2)["distractor"] == 0
+    assert clc.close_nearest(grip, ee, scenes, ended, reach=0.005)["distractor"] == 0
+    scenes.yaw[:, 0] = np.pi / 2   # the bread turned across: its side is now 2.6 cm away
+    assert clc.close_nearest(grip, ee, scenes, ended)["target"] == 0
+    assert clc.close_nearest(grip, ee, scenes, ended, reach=0.03)["target"] == 1
 
 
 def test_demo_scenes_are_rebuilt_from_metadata():
