@@ -11,8 +11,12 @@ flow-noise draws by default) with one thing changed and the target where the dem
 run ``<runs>/<prefix><variant>`` is seed 0 and ``<prefix><variant>_s<k>`` seed k, as
 ``paper_tables.py`` names them. A diagnosis whose JSON (``<run>_<change>.json`` beside the run)
 exists is not run again, so the command resumes. It then writes ``<out>.json``, ``<out>.md``
-(grasped and success per variant and change, pooled over the seeds with their range; ``*``
-against the first variant by the seed-aware rule of ``tables.mark_vs``) and ``<out>.png``.
+and ``<out>.png``: per variant and change, pooled over the seeds with their range (``*``
+against the first variant by the seed-aware rule of ``tables.mark_vs``), the episodes that
+grasped and succeeded, where the first close came (at the target or at a distractor:
+``close_nearest``), and how often the task map's peak in the first frame lies on the grasp
+point (``diagnose_policy.first_frame_anchors``; the uniform baseline's maps are untrained and
+unused, a reference for chance).
 """
 
 from __future__ import annotations
@@ -42,8 +46,8 @@ CHANGES = {
     "unseen_lighting": ("li", dict(condition="unseen_lighting")),
     "unseen_distractors": ("dis", dict(condition="distractors", new_distractors=1)),
 }
-ON_DISTRACTOR = "first close at a distractor"
-MEASURES = ("grasped", "success", ON_DISTRACTOR)
+ON_TARGET, ON_DISTRACTOR = "first close at the target", "first close at a distractor"
+MEASURES = ("grasped", "success", ON_TARGET, ON_DISTRACTOR)
 TASK_HITS = "task map on the grasp point at t = 0"
 
 
@@ -55,6 +59,7 @@ def counts(diag: dict) -> dict:
            "grasped": (round(loop["gripper"]["grasped_episodes"] * n), n)}
     near = loop.get("close_nearest")   # diagnoses from before it was recorded lack it
     if near and near["closes"]:
+        out[ON_TARGET] = (near["target"], near["closes"])
         out[ON_DISTRACTOR] = (near["distractor"], near["closes"])
     return out
 
@@ -236,7 +241,7 @@ def main(argv=None) -> int:
             "closest_to_grasp_point_m") for (r, ch), d in diags.items()},
         first_frame_anchors={f"{r}/{ch}": v for (r, ch), v in anchors.items()})
     of = {m: "of the episodes" for m in MEASURES}
-    of[ON_DISTRACTOR] = "of the episodes that closed"
+    of[ON_TARGET] = of[ON_DISTRACTOR] = "of the episodes that closed"
     of[TASK_HITS] = "of the first frames x cameras with the grasp point in view"
     md = "\n\n".join(tables.success_table(
         dict(policies=cs), columns=changes, average=False,
