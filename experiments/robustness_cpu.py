@@ -244,7 +244,7 @@ def main(argv=None) -> int:
     of[ON_TARGET] = of[ON_DISTRACTOR] = "of the episodes that closed"
     of[TASK_HITS] = "of the first frames x cameras with the grasp point in view"
     md = "\n\n".join(tables.success_table(
-        dict(policies=cs), columns=changes, average=False,
+        dict(policies=cs), columns=changes, average=False, rate=m[0].upper() + m[1:],
         title=f"{m} ({of[m]}), pooled over seeds; * against {next(iter(groups))}")
         for m, cs in per_measure.items()) + "\n"
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)

@@ -105,9 +105,10 @@ def mark_vs(cell, ref) -> str:
 
 
 def success_table(results: dict, columns=None, title: str = "", average: bool = True,
-                  labels: dict | None = None, marks: bool = True) -> str:
+                  labels: dict | None = None, marks: bool = True, rate: str = "Success") -> str:
     """Markdown: rows policies, columns conditions (+ pooled average); the first row is the
-    reference for the significance marks (none with ``marks=False``)."""
+    reference for the significance marks (none with ``marks=False``); ``rate`` names what the
+    cells count (their ``successes`` of ``trials``)."""
     conds = list(columns or results["meta"]["conditions"])
     pols = results["policies"]
     labels = labels or {}
@@ -136,7 +137,7 @@ def success_table(results: dict, columns=None, title: str = "", average: bool = 
     mark_note = (f"{SIG_MARK} = the interval does not overlap the first row's (significant); "
                  f"unmarked differences are not distinguishable at this sample size." if marks
                  else "No significance marks in this table.")
-    lines += ["", f"Success in % with the 95% Wilson interval and the trial count per cell; "
+    lines += ["", f"{rate} in % with the 95% Wilson interval and the trial count per cell; "
               f"{pooled_note}{seed_note}{mark_note}"]
     return "\n".join(lines) + "\n"
 

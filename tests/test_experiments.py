@@ -293,6 +293,7 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     assert [s["successes"] for s in hits["seeds"]] == [4, 1] and hits["trials"] == 8
     md = (tmp_path / "res" / "rob.md").read_text()
     assert "### grasped" in md and "new distractors" in md and "seeds 25-38" in md
+    assert "Grasped in % with the 95% Wilson interval" in md
     assert (tmp_path / "res" / "rob.png").stat().st_size > 1000
     with pytest.raises(SystemExit):
         R.main(args[:-2] + ["--out", str(out), "--changes", "fog"])
