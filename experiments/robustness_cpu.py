@@ -166,21 +166,33 @@ def gather_anchors(diags: dict, groups: dict, changes, runs_dir: str, data_dir: 
 
 
 def plot(per_measure: dict, changes, path: str, seed_names) -> None:
-    """One panel per (measure, change), the variants side by side (``viz.seed_spread``)."""
+    """One panel per (measure, change), the variants side by side (``viz.seed_spread``): the
+    changes are the columns (named on top), the measures the rows (named on the left)."""
     plt = viz._agg()
-    fig, axes = plt.subplots(len(per_measure), len(changes), squeeze=False,
-                             figsize=(2.6 * len(changes), 3.0 * len(per_measure)))
-    for row, (measure, by_variant) in zip(axes, per_measure.items()):
-        for ax, ch in zip(row, changes):
-            cs = {v: c[ch] for v, c in by_variant.items() if ch in c}
+    fig, axes = plt.subplots(len(per_measure), len(changes), squeeze=False, sharey=True,
+                             figsize=(2.3 * len(changes) + 0.8, 2.2 * len(per_measure) + 0.6))
+    for i, (row, (measure, by_variant)) in enumerate(zip(axes, per_measure.items())):
+        labelled = False   # the row's first drawn panel names the measure
+        for j, (ax, ch) in enumerate(zip(row, changes)):
+            cs = {v.replace("_", "\n"): c[ch] for v, c in by_variant.items() if ch in c}
             if not cs:   # not recorded for this change
                 ax.axis("off")
                 continue
-            viz.seed_spread(cs, None, ax=ax, title=f"{measure}: {ch.replace('_', ' ')}",
-                            ylabel="rate", seed_names=seed_names)
+            viz.seed_spread(cs, None, ax=ax, title=ch.replace("_", " ") if i == 0 else " ",
+                            ylabel="" if labelled else measure.replace(" at ", "\nat "),
+                            seed_names=seed_names)
+            ax.tick_params(axis="x", labelsize=7)
+            ax.tick_params(axis="y", labelleft=not labelled)
             ax.set_ylim(0, 1)
+            labelled = True
+            if (i, j) == (0, 0):
+                ax.legend(fontsize=6, loc="lower right")
+            else:
+                ax.get_legend().remove()
+    fig.suptitle("per training seed (dots, 95% CI) and pooled over seeds (grey band)",
+                 fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
