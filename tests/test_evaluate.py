@@ -72,6 +72,8 @@ def test_wilson_interval_closed_form():
     lo, hi = E.wilson(8, 10)
     assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
     assert E.wilson(0, 20)[0] == 0.0 and E.wilson(20, 20)[1] == 1.0
+    for n in (3, 83, 88, 276):   # exact ends where the formula rounds (0 of 83: 3.5e-18)
+        assert E.wilson(0, n)[0] == 0.0 and E.wilson(n, n)[1] == 1.0
 
 
 def test_bad_input_is_refused_before_compiling(tmp_path, env):
