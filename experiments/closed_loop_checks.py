@@ -33,9 +33,6 @@ def demo_trials(env, episodes, condition: str | None = None,
     pose, colour jitter and env key stay the demo's; the condition's appearance ranges and
     distractor pool apply), and ``new_distractors`` = k >= 1 redraws the distractors (objects
     and places; ``generate.demo_scenes``)."""
-    if condition is not None and condition not in scene_lib.CONDITIONS:
-        raise ValueError(f"unknown condition {condition!r}; valid: "
-                         f"{', '.join(scene_lib.CONDITIONS)}")
     if new_distractors is not None and new_distractors < 1:
         raise ValueError(f"new_distractors={new_distractors}: give k >= 1 (one redraw per k), "
                          f"or None for the demos' own distractors")
