@@ -15,14 +15,13 @@ and ``<out>.png``: per variant and change, pooled over the seeds with their rang
 against the first variant by the seed-aware rule of ``tables.mark_vs``), the episodes that
 grasped and succeeded, where the first close came (at the target or at a distractor:
 ``close_nearest``), and how often the task map's peak in the first frame lies on the grasp
-point (``diagnose_policy.first_frame_anchors``; the uniform baseline's maps are untrained and
-unused, a reference for chance).
+point (``diagnose_policy.first_frame_anchors``, recorded by the diagnosis; the uniform
+baseline's maps are untrained and unused, a reference for chance).
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import subprocess
@@ -103,31 +102,6 @@ def diagnose(run_dir: str, data_dir: str, change: dict, out: str, episodes: int,
     return time.time() - t0
 
 
-def first_frame_anchors(run_dir: str, data_dir: str, changes: dict, episodes: int) -> dict:
-    """{change: ``diagnose_policy.first_frame_anchors``} of one run, in this process: for
-    diagnoses written before ``diagnose_policy.py`` recorded them (``demo_scenes_anchors``)."""
-    import diagnose_policy as D
-    from posa_jax import evaluate as E
-    from posa_jax.data import rlds
-    cfg, folder = E.load_checkpoint(run_dir)
-    env = _env(json.dumps(E.sim_of(cfg).to_dict(), sort_keys=True))
-    pol, params, tok = E.build_learned(cfg, folder, env,
-                                       int(cfg.get("eval", {}).get("replan_every", 10)))
-    ds = rlds.load_dataset(data_dir, cfg.data.name, "train")
-    eps = [ds[i] for i in range(min(episodes, len(ds)))]
-    fn = D.chunk_fn(pol, params)
-    return {name: D.first_frame_anchors(env, pol, fn, tok, D.demo_trials(env, eps, **kw), eps)
-            for name, kw in changes.items()}
-
-
-@functools.lru_cache(maxsize=None)
-def _env(sim_json: str):
-    """One GraspEnv per world, so its compiled first render serves every run in that world."""
-    import ml_collections
-    from posa_jax.sim.env import GraspEnv
-    return GraspEnv(ml_collections.ConfigDict(json.loads(sim_json)))
-
-
 def task_hits(anchors: dict, groups: dict, changes) -> dict:
     """{variant: {change: pooled task-map hits at t = 0, per-seed cells}}: how often the task
     map's peak lies within 1.5 patches of the grasp point (``anchor_scores``' hit rate), over
@@ -143,25 +117,6 @@ def task_hits(anchors: dict, groups: dict, changes) -> dict:
                                               successes=round(g["hit_rate"] * g["pairs"]))]),
                           run=r) for g, r in zip(got, names)]
             out[variant][ch] = dict(tables.pooled(seeds), seeds=seeds)
-    return out
-
-
-def gather_anchors(diags: dict, groups: dict, changes, runs_dir: str, data_dir: str,
-                   episodes: int, compute: bool = True) -> dict:
-    """{(run, change): first-frame anchor scores}: from the diagnoses that recorded them, else
-    from ``<run>_first_frame_anchors.json`` beside the run, else (``compute``) worked out here
-    and added to that file."""
-    out = {k: d["demo_scenes_anchors"] for k, d in diags.items() if "demo_scenes_anchors" in d}
-    for r in [r for rs in groups.values() for r in rs]:
-        path = os.path.join(runs_dir, f"{r}_first_frame_anchors.json")
-        have = json.load(open(path)) if os.path.exists(path) else {}
-        todo = {c: CHANGES[c][1] for c in changes if (r, c) not in out and c not in have}
-        if todo and compute:
-            print(f"{r}: first-frame anchor maps, {', '.join(todo)}", flush=True)
-            have.update(first_frame_anchors(os.path.join(runs_dir, r), data_dir, todo, episodes))
-            with open(path, "w") as f:
-                json.dump(have, f, indent=1)
-        out.update({(r, c): v for c, v in have.items() if (r, c) not in out and c in changes})
     return out
 
 
@@ -206,8 +161,6 @@ def main(argv=None) -> int:
     ap.add_argument("--changes", default="all", help=f"comma list of {', '.join(CHANGES)}")
     ap.add_argument("--episodes", type=int, default=23, help="training demos rolled out")
     ap.add_argument("--draws", type=int, default=4, help="flow-noise draws per demo scene")
-    ap.add_argument("--no-anchors", dest="anchors", action="store_false",
-                    help="skip the first-frame anchor maps of diagnoses that lack them")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "robustness_cpu"))
     a = ap.parse_args(argv)
     changes = list(CHANGES) if a.changes == "all" else a.changes.split(",")
@@ -235,8 +188,7 @@ def main(argv=None) -> int:
             seconds[f"{r}/{ch}"] = round(diagnose(os.path.join(a.runs, r), a.data_dir,
                                                   CHANGES[ch][1], path, a.episodes, a.draws))
         diags[r, ch] = json.load(open(path))
-    anchors = gather_anchors(diags, groups, changes, a.runs, a.data_dir, a.episodes,
-                             compute=a.anchors)
+    anchors = {k: d["demo_scenes_anchors"] for k, d in diags.items() if "demo_scenes_anchors" in d}
     per_measure = {m: cells(diags, groups, changes, m) for m in MEASURES}
     per_measure = {m: cs for m, cs in per_measure.items() if any(cs.values())}
     hits = task_hits(anchors, groups, changes)

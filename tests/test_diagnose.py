@@ -116,13 +116,6 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     # the task map at the first frame of each rollout against the demo's grasp point
     first = res["demo_scenes_anchors"]
     assert first["task"]["pairs"] >= 1 and 0 <= first["task"]["hit_rate"] <= 1
-    from experiments import robustness_cpu
-    again = robustness_cpu.first_frame_anchors(  # in-process, as for older diagnoses
-        tiny_checkpoint, str(data), {"li": dict(condition="unseen_lighting")}, 1)["li"]
-    assert again["task"]["pairs"] == first["task"]["pairs"]
-    assert again["task"]["hit_rate"] == first["task"]["hit_rate"]
-    assert again["task"]["value_at_target"] == pytest.approx(first["task"]["value_at_target"],
-                                                             abs=1e-5)
     assert res["flow_steps"] == 4
     # the closed loop inpainted 10 steps of each previous chunk, two noise draws of the scene
     assert res["prefix_steps"] == 10 and res["prefix_schedule"] == "exp"

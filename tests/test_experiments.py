@@ -267,9 +267,6 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
         (tmp_path / run).mkdir(exist_ok=True)
         d = near(diag(k, g), k) if suffix == "nd1" else diag(k, g)
         if run == "t_uniform_s1":  # a diagnosis from before the anchors were recorded
-            (tmp_path / f"{run}_first_frame_anchors.json").write_text(json.dumps(
-                {"training_scene": d["demo_scenes_anchors"], "new_distractors": dict(
-                    task=dict(pairs=4, hit_rate=0.25))}))
             del d["demo_scenes_anchors"]
         (tmp_path / f"{run}_{suffix}.json").write_text(json.dumps(d))
     out = tmp_path / "res" / "rob"
@@ -289,8 +286,9 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     on = res["cells"][R.ON_DISTRACTOR]   # only where every seed's diagnosis recorded it
     assert list(on["posa"]) == ["new_distractors"] and on["posa"]["new_distractors"][
         "successes"] == 1 and on["uniform"]["new_distractors"]["trials"] == 8
-    hits = res["cells"][R.TASK_HITS]["uniform"]["new_distractors"]
-    assert [s["successes"] for s in hits["seeds"]] == [4, 1] and hits["trials"] == 8
+    hits = res["cells"][R.TASK_HITS]
+    assert [s["successes"] for s in hits["posa"]["new_distractors"]["seeds"]] == [2, 1]
+    assert hits["uniform"] == {}   # one seed's diagnoses lack the maps: no uniform cells
     md = (tmp_path / "res" / "rob.md").read_text()
     assert "### grasped" in md and "new distractors" in md and "seeds 25-38" in md
     assert "Grasped in % with the 95% Wilson interval" in md
