@@ -44,13 +44,12 @@ def demo_scenes(prior: scene_lib.ScenePrior, seeds, targets, cells, new_distract
     with 3 and k (``scene.sample``'s distractor_rng): the target's pose, the appearance and the
     env key stay the demo's. None: the demo's own distractors."""
     keys = jax.vmap(scene_lib.seed_key)(seeds)
-    if new_distractors is None:
-        scenes = jax.vmap(lambda k, t, c: scene_lib.sample(k, prior, t, c))(keys, targets, cells)
-    else:
-        def redrawn(k, t, c):
-            k_d = jax.random.fold_in(jax.random.fold_in(k, 3), new_distractors)
-            return scene_lib.sample(k, prior, t, c, distractor_rng=k_d)
-        scenes = jax.vmap(redrawn)(keys, targets, cells)
+    def one(k, t, c):
+        k_d = (None if new_distractors is None
+               else jax.random.fold_in(jax.random.fold_in(k, 3), new_distractors))
+        return scene_lib.sample(k, prior, t, c, distractor_rng=k_d)
+
+    scenes = jax.vmap(one)(keys, targets, cells)
     k_env = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
     k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
     return scenes, k_env, k_exp
