@@ -25,6 +25,7 @@ import os
 import ml_collections
 
 REFINE_MODES = ("union", "task", "end", "max", "none")
+REFINE_GATES = ("soft", "hard")
 BACKBONES = ("dino", "clip")
 
 
@@ -76,6 +77,8 @@ def base_config() -> ml_collections.ConfigDict:
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
     m.refine = "union"             # how M_task and M_end combine before F_ref = M * F_DINO
+    m.refine_gate = "soft"         # "hard": F_ref = 1[M > refine_threshold] * F_DINO
+    m.refine_threshold = 0.5       # the hard gate's cut on the combined map
     m.state_token = True           # False: the flow does not see the proprioceptive state
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)
@@ -191,6 +194,11 @@ def validate_config(cfg: ml_collections.ConfigDict,
     m = cfg.model
     if m.refine not in REFINE_MODES:
         raise ValueError(f"config.model.refine={m.refine!r}; valid: {REFINE_MODES}")
+    if m.get("refine_gate", "soft") not in REFINE_GATES:
+        raise ValueError(f"config.model.refine_gate={m.refine_gate!r}; valid: {REFINE_GATES}")
+    if not 0.0 < m.get("refine_threshold", 0.5) < 1.0:
+        raise ValueError(f"config.model.refine_threshold={m.refine_threshold!r}: the hard gate "
+                         f"cuts a map in [0, 1], so give a value strictly between 0 and 1")
     from posa_jax.losses import FOCAL_REDUCTIONS  # jax-importing: only when validating
     reduction = cfg.loss.get("focal_reduction", "mean")
     if reduction not in FOCAL_REDUCTIONS:

@@ -95,6 +95,33 @@ def test_no_anchor_loss_removes_its_gradient(tiny):
     assert tree_abs_max(g["anchor_head"]) == 0.0 and tree_abs_max(g["flow"]) > 0.0
 
 
+def test_hard_gate_zeroes_tokens_outside_the_maps(tiny):
+    """``refine_gate="hard"``: the refined tokens are F_DINO where the combined map is above the
+    threshold and exact zeros elsewhere; the gate's gradient is the soft map's
+    (straight-through), so the action loss alone still trains the anchor head."""
+    config, model, params, batch = tiny
+    enc = lambda m: m.apply({"params": params}, batch["images"][:2], batch["tokens"][:2],
+                            method=P.PosAPolicy.encode)
+    soft = enc(model)
+    w = np.asarray(soft["refine_weights"])
+    cfg = config.copy_and_resolve_references()
+    cfg.model.refine_gate, cfg.model.refine_threshold = "hard", float(np.median(w))
+    cfg.loss.use_anchor_loss = False
+    validate_config(cfg)
+    hard_model, _ = build(cfg)
+    hard = enc(hard_model)
+    keep = w > cfg.model.refine_threshold
+    assert 0 < keep.sum() < keep.size
+    f_dino = np.asarray(soft["refined"]) / w[..., None]
+    refined = np.asarray(hard["refined"])
+    assert np.all(refined[~keep] == 0.0)
+    np.testing.assert_allclose(refined[keep], f_dino[keep], rtol=1e-5, atol=1e-6)
+    assert tree_abs_max(grads_of(hard_model, params, batch)["anchor_head"]) > 0.0
+    c = jnp.arange(6.0).reshape(1, 2, 3)
+    g = jax.grad(lambda x: (P.gate_maps(x, "hard", 0.5) * c).sum())(jnp.full((1, 2, 3), 0.3))
+    np.testing.assert_array_equal(g, c)
+
+
 def test_no_contrastive_leaves_temperature_untouched(tiny):
     config, model, params, batch = tiny
     assert float(jnp.abs(grads_of(model, params, batch)["log_tau"])) > 0.0
@@ -200,6 +227,14 @@ def test_bad_inputs_name_the_field(tiny):
     cfg = config.copy_and_resolve_references()
     cfg.model.refine = "both"
     with pytest.raises(ValueError, match="refine"):
+        validate_config(cfg)
+    cfg = config.copy_and_resolve_references()
+    cfg.model.refine_gate = "binary"
+    with pytest.raises(ValueError, match="refine_gate='binary'.*soft"):
+        validate_config(cfg)
+    cfg = config.copy_and_resolve_references()
+    cfg.model.refine_threshold = 1.0
+    with pytest.raises(ValueError, match="refine_threshold=1.0.*between 0 and 1"):
         validate_config(cfg)
     cfg = config.copy_and_resolve_references()
     cfg.model.chunk_step_stats, cfg.model.relative_actions = True, False
