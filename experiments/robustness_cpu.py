@@ -17,6 +17,10 @@ grasped and succeeded, where the first close came (at the target or at a distrac
 ``close_nearest``), and how often the task map's peak in the first frame lies on the grasp
 point (``diagnose_policy.first_frame_anchors``, recorded by the diagnosis; the uniform
 baseline's maps are untrained and unused, a reference for chance).
+
+``--reference <earlier output>.json`` puts the variants of an earlier output first, from its
+pooled and per-seed cells, so a new variant (say ``--variants hard_gate``) is marked against
+them without their runs on disk.
 """
 
 from __future__ import annotations
@@ -120,6 +124,27 @@ def task_hits(anchors: dict, groups: dict, changes) -> dict:
     return out
 
 
+def load_reference(path: str, variants) -> dict:
+    """An earlier output of this script, checked to share no variant with ``variants``."""
+    if not os.path.exists(path):
+        raise SystemExit(f"--reference {path}: no such file (an earlier output .json of "
+                         f"this script)")
+    ref = json.load(open(path))
+    if "cells" not in ref or "runs" not in ref:
+        raise SystemExit(f"--reference {path}: not an output of this script (no cells / runs)")
+    both = sorted(set(ref["runs"]) & set(variants))
+    if both:
+        raise SystemExit(f"--reference {path} already holds variant(s) {both}: drop them from "
+                         f"--variants, or leave --reference out to diagnose them again")
+    return ref
+
+
+def with_reference(ref_cells: dict, per_measure: dict) -> dict:
+    """{measure: {variant: cells}} with the reference's variants first, then the new ones."""
+    return {m: {**ref_cells.get(m, {}), **per_measure.get(m, {})}
+            for m in dict.fromkeys([*ref_cells, *per_measure])}
+
+
 def plot(per_measure: dict, changes, path: str, seed_names) -> None:
     """One panel per (measure, change), the variants side by side (``viz.seed_spread``): the
     changes are the columns (named on top), the measures the rows (named on the left)."""
@@ -161,6 +186,8 @@ def main(argv=None) -> int:
     ap.add_argument("--changes", default="all", help=f"comma list of {', '.join(CHANGES)}")
     ap.add_argument("--episodes", type=int, default=23, help="training demos rolled out")
     ap.add_argument("--draws", type=int, default=4, help="flow-noise draws per demo scene")
+    ap.add_argument("--reference", default=None,
+                    help="an earlier output .json whose variants come first (module docstring)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "robustness_cpu"))
     a = ap.parse_args(argv)
     changes = list(CHANGES) if a.changes == "all" else a.changes.split(",")
@@ -172,6 +199,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         ap.error(str(e))
     variants = a.variants.split(",")
+    ref = load_reference(a.reference, variants) if a.reference else None
     named = runs_lib.seeded({a.prefix + v: {} for v in variants}, seeds)[1]  # its naming rule
     groups = dict(zip(variants, named.values()))
     missing = [r for rs in groups.values() for r in rs
@@ -194,15 +222,20 @@ def main(argv=None) -> int:
     hits = task_hits(anchors, groups, changes)
     if any(hits.values()):
         per_measure[TASK_HITS] = hits
+    closest = {f"{r}/{ch}": d["demo_scenes_closed_loop"].get("closest_to_grasp_point_m")
+               for (r, ch), d in diags.items()}
+    if ref:
+        per_measure = with_reference(ref["cells"], per_measure)
+        groups = {**ref["runs"], **groups}
+        closest = {**ref.get("closest_to_grasp_point_m", {}), **closest}
     payload = dict(
         provenance(), what="CPU seed runs in their training scenes, changed around the target",
+        reference=ref and dict(path=os.path.relpath(a.reference), commit=ref.get("commit")),
         runs=groups, changes={c: CHANGES[c][1] for c in changes},
         episodes_per_run=a.episodes * a.draws, seconds_this_call=seconds,
         diagnosed_at={f"{r}/{ch}": d.get("commit") for (r, ch), d in diags.items()},
         scene_change={f"{r}/{ch}": d.get("demo_scene_change") for (r, ch), d in diags.items()},
-        cells=per_measure,
-        closest_to_grasp_point_m={f"{r}/{ch}": d["demo_scenes_closed_loop"].get(
-            "closest_to_grasp_point_m") for (r, ch), d in diags.items()},
+        cells=per_measure, closest_to_grasp_point_m=closest,
         first_frame_anchors={f"{r}/{ch}": v for (r, ch), v in anchors.items()})
     of = {m: "of the episodes" for m in MEASURES}
     of[ON_TARGET] = of[ON_DISTRACTOR] = "of the episodes that closed"

@@ -299,3 +299,18 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     with pytest.raises(SystemExit):
         R.main(args + ["--seeds", "3"])   # no t_posa_s2
     assert "no trained run(s) ['t_posa_s2', 't_uniform_s2']" in capsys.readouterr().err
+    for run, (k, n_grasped) in {"t_gate": (1, 8), "t_gate_s1": (0, 8)}.items():
+        (tmp_path / run).mkdir()
+        for suffix in ("cl", "nd1"):
+            (tmp_path / f"{run}_{suffix}.json").write_text(json.dumps(near(diag(k, n_grasped), 0)))
+    ref = str(tmp_path / "res" / "rob.json")
+    new = lambda v, name: [*args[:7], v, *args[8:-1], str(out) + name, "--reference", ref]
+    assert R.main(new("gate", "2")) == 0
+    both = json.loads((tmp_path / "res" / "rob2.json").read_text())
+    assert list(both["runs"]) == ["posa", "uniform", "gate"]
+    assert both["cells"]["grasped"]["posa"] == g["posa"]   # the reference's cells, as they were
+    assert both["cells"]["grasped"]["gate"]["new_distractors"]["successes"] == 16
+    assert both["reference"]["commit"] == res["commit"]
+    assert "against posa" in (tmp_path / "res" / "rob2.md").read_text()
+    with pytest.raises(SystemExit, match=r"already holds variant\(s\) \['uniform'\]"):
+        R.main(new("uniform", "3"))
