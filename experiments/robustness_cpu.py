@@ -230,7 +230,7 @@ def main(argv=None) -> int:
         closest = {**ref.get("closest_to_grasp_point_m", {}), **closest}
     payload = dict(
         provenance(), what="CPU seed runs in their training scenes, changed around the target",
-        reference=ref and dict(path=os.path.relpath(a.reference), commit=ref.get("commit")),
+        reference=ref and dict(file=os.path.basename(a.reference), commit=ref.get("commit")),
         runs=groups, changes={c: CHANGES[c][1] for c in changes},
         episodes_per_run=a.episodes * a.draws, seconds_this_call=seconds,
         diagnosed_at={f"{r}/{ch}": d.get("commit") for (r, ch), d in diags.items()},
