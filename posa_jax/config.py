@@ -25,7 +25,7 @@ import os
 import ml_collections
 
 REFINE_MODES = ("union", "task", "end", "max", "none")
-REFINE_GATES = ("soft", "hard")
+REFINE_GATES = ("soft", "hard", "hard_relative")
 BACKBONES = ("dino", "clip")
 
 
@@ -77,8 +77,10 @@ def base_config() -> ml_collections.ConfigDict:
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
     m.refine = "union"             # how M_task and M_end combine before F_ref = M * F_DINO
-    m.refine_gate = "soft"         # "hard": F_ref = 1[M > refine_threshold] * F_DINO
-    m.refine_threshold = 0.5       # the hard gate's cut on the combined map
+    m.refine_gate = "soft"         # "hard": F_ref = 1[M > refine_threshold] * F_DINO;
+    #                                "hard_relative": 1[M > refine_threshold * max_patches(M)]
+    m.refine_threshold = 0.5       # the hard gates' cut on the combined map
+    m.refine_stop_gradient = False # True: the action loss does not reach the maps through F_ref
     m.state_token = True           # False: the flow does not see the proprioceptive state
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)

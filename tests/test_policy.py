@@ -117,9 +117,13 @@ def test_hard_gate_zeroes_tokens_outside_the_maps(tiny):
     assert np.all(refined[~keep] == 0.0)
     np.testing.assert_allclose(refined[keep], f_dino[keep], rtol=1e-5, atol=1e-6)
     assert tree_abs_max(grads_of(hard_model, params, batch)["anchor_head"]) > 0.0
+    cfg.model.refine_stop_gradient = True   # now only the (disabled) anchor loss reaches them
+    assert tree_abs_max(grads_of(build(cfg)[0], params, batch)["anchor_head"]) == 0.0
     c = jnp.arange(6.0).reshape(1, 2, 3)
     g = jax.grad(lambda x: (P.gate_maps(x, "hard", 0.5) * c).sum())(jnp.full((1, 2, 3), 0.3))
     np.testing.assert_array_equal(g, c)
+    m = jnp.asarray([[[0.1, 0.2, 0.3], [0.02, 0.05, 0.011]]])   # per camera: cut at half its max
+    np.testing.assert_array_equal(P.gate_maps(m, "hard_relative", 0.5), [[[0, 1, 1], [0, 1, 0]]])
 
 
 def test_no_contrastive_leaves_temperature_untouched(tiny):

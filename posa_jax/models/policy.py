@@ -21,13 +21,16 @@ union of the two supervised regions; the probabilistic OR keeps gradients to bot
 ``vision_backbone="clip"`` (the paper's LIBERO variant) F_ref = M * F_I and no DINOv2 is built.
 Gradients of the action loss flow through M into the anchor head (the paper does not stop them).
 
-Gates (``config.model.refine_gate``): "soft" (the paper's F_ref = M * F_DINO) and "hard", an
-experiment of ours, not the paper's: F_ref = 1[M > refine_threshold] * F_DINO, so the tokens
-outside the maps reach the flow transformer as exact zeros, not at a low weight. Decision: the
-cut is applied on the DINOv2 grid (after the resize) and is straight-through (the forward pass
-uses the 0/1 gate, the backward pass the soft map's gradient), so the action loss still reaches
-the anchor head as it does with the soft gate. DINOv2's tokens inside the maps are computed over
-the whole image, so even the hard gate does not hide the rest of the scene from them entirely.
+Gates (``config.model.refine_gate``): "soft" (the paper's F_ref = M * F_DINO) and two hard
+ones, an experiment of ours, not the paper's: "hard" F_ref = 1[M > refine_threshold] * F_DINO and
+"hard_relative" F_ref = 1[M > refine_threshold * max(M)] * F_DINO (the max over one camera's
+patches, so the cut does not depend on how confident the maps are), so the tokens outside the
+maps reach the flow transformer as exact zeros, not at a low weight. Decision: the cut is applied
+on the DINOv2 grid (after the resize) and is straight-through (the forward pass uses the 0/1
+gate, the backward pass the soft map's gradient), so the action loss still reaches the anchor
+head as it does with the soft gate, unless ``refine_stop_gradient`` stops it (then only the
+anchor loss shapes the maps). DINOv2's tokens inside the maps are computed over the whole image,
+so even a hard gate does not hide the rest of the scene from them entirely.
 """
 
 from __future__ import annotations
@@ -70,12 +73,15 @@ def combine_maps(maps: jnp.ndarray, mode: str) -> jnp.ndarray:
 
 def gate_maps(weights: jnp.ndarray, gate: str, threshold: float) -> jnp.ndarray:
     """weights [B, C, N] in [0, 1] -> the refine gate [B, C, N] per ``gate`` (module docstring):
-    "soft" the weights themselves, "hard" 1[weights > threshold] with a straight-through
-    gradient (exactly 0 where the map is at or below the threshold)."""
+    "soft" the weights themselves; "hard" 1[weights > threshold] and "hard_relative"
+    1[weights > threshold * max_N(weights)], both with a straight-through gradient (exactly 0
+    where the map is at or below the cut)."""
     if gate == "soft":
         return weights
-    if gate == "hard":
-        hard = (weights > threshold).astype(weights.dtype)
+    if gate in ("hard", "hard_relative"):
+        cut = threshold * (weights.max(axis=-1, keepdims=True) if gate == "hard_relative"
+                           else 1.0)
+        hard = (weights > cut).astype(weights.dtype)
         return weights + jax.lax.stop_gradient(hard - weights)
     raise ValueError(f"unknown refine gate {gate!r}")
 
@@ -147,8 +153,10 @@ class PosAPolicy(nn.Module):
         else:
             f_v = f_i
         weights = combine_maps(jax.nn.sigmoid(logits), m.refine)
-        weights = gate_maps(resize_maps(weights, self.clip_grid, self.visual_grid),
-                            m.get("refine_gate", "soft"), m.get("refine_threshold", 0.5))
+        weights = resize_maps(weights, self.clip_grid, self.visual_grid)
+        if m.get("refine_stop_gradient", False):
+            weights = jax.lax.stop_gradient(weights)
+        weights = gate_maps(weights, m.get("refine_gate", "soft"), m.get("refine_threshold", 0.5))
         refined = weights[..., None].astype(f_v.dtype) * f_v
         return dict(f_x=f_x, f_e=f_e, clip_patches=f_i, anchor_logits=logits, refined=refined,
                     refine_weights=weights)
