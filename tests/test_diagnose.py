@@ -149,6 +149,43 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
     assert res["start_chunk"] == {"episodes": 1}   # nor another episode to average
 
 
+def test_first_chunk_change_on_the_tiny_checkpoint(tiny_checkpoint, tmp_path, capsys):
+    """experiments/first_chunk_change_cpu.py: its two measures in closed form, then one demo of
+    the tiny run in its scene and under held-out lighting (the tiny world has no distractors)."""
+    spec = importlib.util.spec_from_file_location(
+        "first_chunk_change_cpu", ROOT / "experiments" / "first_chunk_change_cpu.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    a = np.zeros((2, 3, 4))
+    a[0, 0] = 3.0
+    b = a.copy()
+    b[0, 0, 0] += 4.0 * 3.0 * 2   # ||a[mask]|| = 6, ||b - a|| = 24
+    mask = np.zeros((2, 3), bool)
+    mask[0, 0] = True
+    assert mod.relative_change(a, b, mask) == pytest.approx(4.0)
+    assert mod.relative_change(a, a, ~mask) == 0.0
+    assert np.isnan(mod.relative_change(a, b, np.zeros_like(mask)))   # no patch to compare
+    assert mod.jaccard(np.array([1, 1, 0, 0], bool), np.array([0, 1, 1, 0], bool)) == 1 / 3
+    assert mod.jaccard(np.zeros(3, bool), np.zeros(3, bool)) == 1.0
+    run = pathlib.Path(tiny_checkpoint)
+    out = tmp_path / "fcc.json"
+    assert mod.main(["--runs", str(run.parent), "--data-dir", str(run.parent / "data"),
+                     "--names", run.name, "--change", "unseen_lighting", "--episodes", "1",
+                     "--out", str(out)]) == 0
+    r = json.loads(out.read_text())["runs"][run.name]
+    assert r["demos"] == 1 and r["refine_gate"] == "soft" and 0 < r["kept"] <= 1
+    assert 0 <= r["kept_jaccard"] <= 1 and 0 < r["gate_mean"] < 1
+    assert r["chunk_noise"] > 0 and r["chunk_change"] > 0   # other noise, other light: moved
+    assert r["token_change_kept"] > 0                      # the light reaches the tokens
+    with pytest.raises(SystemExit):
+        mod.main(["--runs", str(run.parent), "--data-dir", "x", "--names", "nothing"])
+    assert "no trained run(s) ['nothing']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main(["--runs", str(run.parent), "--data-dir", "x", "--names", run.name,
+                  "--change", "training_scene"])
+    assert "--change 'training_scene'; valid: new_distractors" in capsys.readouterr().err
+
+
 def test_diagnose_policy_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         load_module().main(["--checkpoint", "nowhere", "--data-dir", "nowhere",

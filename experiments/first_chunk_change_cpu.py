@@ -1,0 +1,133 @@
+"""What reaches the flow transformer when the distractors around a training scene's target move.
+
+    python experiments/first_chunk_change_cpu.py --runs runs --data-dir runs/overfit_data \
+        --names t1_posa,t1_hard_gate_rel [--change new_distractors] [--episodes 23] [--out F]
+
+For each run and each of its training demos: the first frame of the demo's own scene and of the
+same scene with one thing changed (``robustness_cpu.CHANGES``: the target where the demo had
+it, the arm at the same start). Per run it reports, pooled over the demos:
+  - ``gate_mean``: the refine gate's mean over the DINOv2 patches; ``kept``: the fraction of
+    patches it keeps (hard gates: gate > 0; the soft gate: weight above half the camera's
+    largest, the patches ``hard_relative`` at 0.5 would keep), and ``kept_jaccard`` how much
+    the kept sets of the two scenes overlap (intersection / union, per camera);
+  - ``token_change_kept`` / ``token_change_rest``: ||F_ref' - F_ref|| / ||F_ref|| over the
+    patches kept in both scenes / kept in neither (0 when a hard gate zeroes them in both);
+  - ``chunk_change``: the mean absolute change of the first chunk's joint targets (rad) between
+    the two scenes with the same flow noise, beside ``chunk_noise``, the change between two
+    noise draws in the training scene: the sampler's own spread, for scale.
+A hard gate hides the rest of the image only from the flow transformer: the DINOv2 tokens it
+keeps are computed by attention over every patch, so a change anywhere can reach them.
+Writes JSON (``--out``, default ``experiments/results/first_chunk_change_cpu.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path[:0] = [os.path.dirname(os.path.abspath(__file__)),
+                os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
+
+import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from closed_loop_checks import demo_trials  # noqa: E402
+from diagnose_policy import JOINTS, _first_images  # noqa: E402
+from posa_jax import evaluate as E  # noqa: E402
+from posa_jax.data import rlds  # noqa: E402
+from posa_jax.models.policy import PosAPolicy  # noqa: E402
+from posa_jax.provenance import provenance  # noqa: E402
+from posa_jax.sim.env import GraspEnv  # noqa: E402
+from robustness_cpu import CHANGES  # noqa: E402
+
+
+def relative_change(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """||b - a|| / ||a|| over the patches where ``mask`` [..., N] holds (tokens [..., N, D]);
+    0 where both are zero, NaN when the mask is empty."""
+    if not mask.any():
+        return float("nan")
+    num, den = np.linalg.norm((b - a)[mask]), np.linalg.norm(a[mask])
+    return 0.0 if num == 0.0 else float(num / max(den, 1e-12))
+
+
+def jaccard(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (1 when both are empty)."""
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
+    cfg, folder = E.load_checkpoint(run_dir)
+    env = GraspEnv(E.sim_of(cfg))
+    pol, params, tok = E.build_learned(cfg, folder, env, 10, E.prefix_of(cfg))
+    ds = rlds.load_dataset(data_dir, cfg.data.name, "train")
+    eps = [ds[i] for i in range(min(episodes, len(ds)))]
+    render = _first_images(env)
+    trials = [demo_trials(env, eps, **kw) for kw in ({}, change)]   # (scenes, keys, names)
+    views = [np.asarray(render(keys, scenes)) for scenes, keys, _ in trials]
+    encode = jax.jit(lambda im, t: pol.model.apply({"params": params}, im, t,
+                                                   method=PosAPolicy.encode))
+    chunk = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[0])
+    soft = cfg.model.get("refine_gate", "soft") == "soft"
+    rows = []
+    for b, ep in enumerate(eps):
+        tokens = jnp.asarray(tok([ep["language_instruction"]]))
+        state = jnp.asarray(ep["state"][0][None])
+        enc = [encode(jnp.asarray(v[b:b + 1]), tokens) for v in views]
+        f = [np.asarray(e["refined"])[0] for e in enc]              # [C, N, D]
+        w = [np.asarray(e["refine_weights"])[0] for e in enc]       # [C, N]
+        kept = [x > 0.5 * x.max(-1, keepdims=True) if soft else x > 0 for x in w]
+        both, neither = kept[0] & kept[1], ~(kept[0] | kept[1])
+        acts = [np.asarray(chunk(dict(images=jnp.asarray(v[b:b + 1]), state=state), tokens,
+                                 jax.random.PRNGKey(k)))[0, :, JOINTS]
+                for v, k in ((views[0], 0), (views[1], 0), (views[0], 1))]
+        rows.append(dict(gate_mean=float(w[0].mean()), kept=float(kept[0].mean()),
+                         kept_jaccard=float(np.mean([jaccard(kept[0][c], kept[1][c])
+                                                     for c in range(len(w[0]))])),
+                         token_change_kept=relative_change(f[0], f[1], both),
+                         token_change_rest=relative_change(f[0], f[1], neither),
+                         chunk_change=float(np.abs(acts[1] - acts[0]).mean()),
+                         chunk_noise=float(np.abs(acts[2] - acts[0]).mean())))
+    return dict(refine_gate=cfg.model.get("refine_gate", "soft"),
+                refine_stop_gradient=bool(cfg.model.get("refine_stop_gradient", False)),
+                demos=len(rows), **{k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", required=True, help="folder of the trained runs")
+    ap.add_argument("--data-dir", required=True, help="the runs' training data")
+    ap.add_argument("--names", required=True, help="comma list of runs under --runs")
+    ap.add_argument("--change", default="new_distractors",
+                    help=f"one of {', '.join(c for c in CHANGES if c != 'training_scene')}")
+    ap.add_argument("--episodes", type=int, default=23, help="training demos")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                                  "results", "first_chunk_change_cpu.json"))
+    a = ap.parse_args(argv)
+    if a.change not in CHANGES or a.change == "training_scene":
+        ap.error(f"--change {a.change!r}; valid: "
+                 f"{', '.join(c for c in CHANGES if c != 'training_scene')}")
+    names = [n for n in a.names.split(",") if n]
+    missing = [n for n in names if not os.path.isdir(os.path.join(a.runs, n))]
+    if missing:
+        ap.error(f"no trained run(s) {missing} under {a.runs}")
+    out = dict(provenance(), what=__doc__.splitlines()[0], change=a.change,
+               change_args=CHANGES[a.change][1], runs={})
+    for n in names:
+        out["runs"][n] = one_run(os.path.join(a.runs, n), a.data_dir, CHANGES[a.change][1],
+                                 a.episodes)
+        print(n, json.dumps(out["runs"][n]), flush=True)
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as fh:
+        json.dump(out, fh, indent=1)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
