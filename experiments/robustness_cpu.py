@@ -124,6 +124,22 @@ def task_hits(anchors: dict, groups: dict, changes) -> dict:
     return out
 
 
+def training_summary(run_dir: str) -> dict | None:
+    """The run's last validation loss and its mean anchor loss over the last tenth of the
+    logged training steps (``train_history.json``), or None without a history."""
+    path = os.path.join(run_dir, "train_history.json")
+    if not os.path.exists(path):
+        return None
+    hist = json.load(open(path))
+    logged = [e for e in hist if "anchor" in e]
+    tail = logged[len(logged) - max(1, len(logged) // 10):]
+    vals = [e["val_loss"] for e in hist if "val_loss" in e]
+    return dict(steps=max((e["step"] for e in hist), default=0),
+                val_loss=vals[-1] if vals else None,
+                anchor_loss_last_tenth=sum(e["anchor"] for e in tail) / len(tail)
+                if tail else None)
+
+
 def load_reference(path: str, variants) -> dict:
     """An earlier output of this script, checked to share no variant with ``variants``."""
     if not os.path.exists(path):
@@ -232,6 +248,8 @@ def main(argv=None) -> int:
         provenance(), what="CPU seed runs in their training scenes, changed around the target",
         reference=ref and dict(file=os.path.basename(a.reference), commit=ref.get("commit")),
         runs=groups, changes={c: CHANGES[c][1] for c in changes},
+        training={r: training_summary(os.path.join(a.runs, r)) for r in dict.fromkeys(
+            r for r, _ in diags)},
         episodes_per_run=a.episodes * a.draws, seconds_this_call=seconds,
         diagnosed_at={f"{r}/{ch}": d.get("commit") for (r, ch), d in diags.items()},
         scene_change={f"{r}/{ch}": d.get("demo_scene_change") for (r, ch), d in diags.items()},

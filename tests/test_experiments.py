@@ -303,6 +303,8 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
         (tmp_path / run).mkdir()
         for suffix in ("cl", "nd1"):
             (tmp_path / f"{run}_{suffix}.json").write_text(json.dumps(near(diag(k, n_grasped), 0)))
+    hist = [dict(step=k, anchor=k / 10) for k in range(1, 21)] + [dict(step=20, val_loss=0.7)]
+    (tmp_path / "t_gate" / "train_history.json").write_text(json.dumps(hist))
     ref = str(tmp_path / "res" / "rob.json")
     new = lambda v, name: [*args[:7], v, *args[8:-1], str(out) + name, "--reference", ref]
     assert R.main(new("gate", "2")) == 0
@@ -311,6 +313,10 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     assert both["cells"]["grasped"]["posa"] == g["posa"]   # the reference's cells, as they were
     assert both["cells"]["grasped"]["gate"]["new_distractors"]["successes"] == 16
     assert both["reference"]["commit"] == res["commit"]
+    assert both["training"]["t_gate"] == dict(   # the anchor loss of the last 2 of 20 entries
+        steps=20, val_loss=0.7, anchor_loss_last_tenth=pytest.approx(1.95))
+    assert both["training"]["t_gate_s1"] is None and set(both["training"]) == {"t_gate",
+                                                                                "t_gate_s1"}
     assert "against posa" in (tmp_path / "res" / "rob2.md").read_text()
     with pytest.raises(SystemExit, match=r"already holds variant\(s\) \['uniform'\]"):
         R.main(new("uniform", "3"))
