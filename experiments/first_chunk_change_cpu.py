@@ -40,10 +40,12 @@ from closed_loop_checks import demo_trials  # noqa: E402
 from diagnose_policy import JOINTS, _first_images  # noqa: E402
 from posa_jax import evaluate as E  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
-from posa_jax.models.policy import PosAPolicy  # noqa: E402
+from posa_jax.models.policy import PosAPolicy, gate_maps  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
 from robustness_cpu import CHANGES  # noqa: E402
+
+CHANGED = [c for c in CHANGES if c != "training_scene"]   # the changes to compare against
 
 
 def relative_change(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -81,7 +83,8 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
         enc = [encode(jnp.asarray(v[b:b + 1]), tokens) for v in views]
         f = [np.asarray(e["refined"])[0] for e in enc]              # [C, N, D]
         w = [np.asarray(e["refine_weights"])[0] for e in enc]       # [C, N]
-        kept = [x > 0.5 * x.max(-1, keepdims=True) if soft else x > 0 for x in w]
+        kept = [(np.asarray(gate_maps(jnp.asarray(x), "hard_relative", 0.5)) if soft else x) > 0
+                for x in w]
         both, neither = kept[0] & kept[1], ~(kept[0] | kept[1])
         acts = [np.asarray(chunk(dict(images=jnp.asarray(v[b:b + 1]), state=state), tokens,
                                  jax.random.PRNGKey(k)))[0, :, JOINTS]
@@ -104,14 +107,13 @@ def main(argv=None) -> int:
     ap.add_argument("--data-dir", required=True, help="the runs' training data")
     ap.add_argument("--names", required=True, help="comma list of runs under --runs")
     ap.add_argument("--change", default="new_distractors",
-                    help=f"one of {', '.join(c for c in CHANGES if c != 'training_scene')}")
+                    help=f"one of {', '.join(CHANGED)}")
     ap.add_argument("--episodes", type=int, default=23, help="training demos")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                   "results", "first_chunk_change_cpu.json"))
     a = ap.parse_args(argv)
-    if a.change not in CHANGES or a.change == "training_scene":
-        ap.error(f"--change {a.change!r}; valid: "
-                 f"{', '.join(c for c in CHANGES if c != 'training_scene')}")
+    if a.change not in CHANGED:
+        ap.error(f"--change {a.change!r}; valid: {', '.join(CHANGED)}")
     names = [n for n in a.names.split(",") if n]
     missing = [n for n in names if not os.path.isdir(os.path.join(a.runs, n))]
     if missing:
