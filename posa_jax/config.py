@@ -81,6 +81,7 @@ def base_config() -> ml_collections.ConfigDict:
     #                                "hard_relative": 1[M > refine_threshold * max_patches(M)]
     m.refine_threshold = 0.5       # the hard gates' cut on the combined map
     m.refine_stop_gradient = False # True: the action loss does not reach the maps through F_ref
+    m.refine_mask_input = False    # True (hard gates): DINOv2 also sees only the kept patches
     m.state_token = True           # False: the flow does not see the proprioceptive state
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)
@@ -201,6 +202,11 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if not 0.0 < m.get("refine_threshold", 0.5) < 1.0:
         raise ValueError(f"config.model.refine_threshold={m.refine_threshold!r}: the hard gate "
                          f"cuts a map in [0, 1], so give a value strictly between 0 and 1")
+    if m.get("refine_mask_input", False) and (m.get("refine_gate", "soft") == "soft"
+                                              or m.vision_backbone != "dino"):
+        raise ValueError("config.model.refine_mask_input=True blanks DINOv2's input outside a "
+                         "hard gate's cut: set config.model.refine_gate to 'hard' or "
+                         "'hard_relative' and config.model.vision_backbone='dino'")
     from posa_jax.losses import FOCAL_REDUCTIONS  # jax-importing: only when validating
     reduction = cfg.loss.get("focal_reduction", "mean")
     if reduction not in FOCAL_REDUCTIONS:

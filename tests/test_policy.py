@@ -126,6 +126,44 @@ def test_hard_gate_zeroes_tokens_outside_the_maps(tiny):
     np.testing.assert_array_equal(P.gate_maps(m, "hard_relative", 0.5), [[[0, 1, 1], [0, 1, 0]]])
 
 
+def test_masked_input_hides_the_patches_outside_the_cut(tiny):
+    """``refine_mask_input``: DINOv2 sees only the kept patches, so redrawing the pixels of a
+    patch outside the cut (with the cut unchanged) leaves every refined token exactly as it was,
+    while without the mask DINOv2's attention carries the change into the kept tokens."""
+    config, _, params, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.model.refine_gate, cfg.model.refine_threshold = "hard_relative", 0.99
+    validate_config(cfg)
+    plain = build(cfg)[0]
+    cfg.model.refine_mask_input = True
+    validate_config(cfg)
+    masked = build(cfg)[0]
+    images = np.asarray(batch["images"][:1])
+    enc = lambda m, im: m.apply({"params": params}, jnp.asarray(im), batch["tokens"][:1],
+                                method=P.PosAPolicy.encode)
+    before = enc(masked, images)
+    gate = np.asarray(before["refine_weights"])[0, 0]          # camera 0 [Nd]
+    p = cfg.model.dino.patch_size
+    gw = cfg.model.image_size // p
+    out = int(np.flatnonzero(gate == 0)[0])
+    r, c = divmod(out, gw)
+    changed = images.copy()
+    patch = changed[0, 0, r * p:(r + 1) * p, c * p:(c + 1) * p]
+    patch[...] = 255 - patch                                   # a patch outside the cut
+    after = enc(masked, changed)
+    np.testing.assert_array_equal(after["refine_weights"], before["refine_weights"])
+    np.testing.assert_array_equal(after["refined"], before["refined"])
+    kept = gate > 0
+    plain_change = np.asarray(enc(plain, changed)["refined"] - enc(plain, images)["refined"])
+    assert np.abs(plain_change[0, 0, kept]).max() > 1e-4
+    x = jnp.arange(2 * 4 * 4 * 3, dtype=jnp.float32).reshape(2, 4, 4, 3)
+    g = jnp.asarray([[1.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    y = np.asarray(P.mask_patches(x, g, 2))
+    np.testing.assert_array_equal(y[0, :2, :2], x[0, :2, :2])
+    np.testing.assert_array_equal(y[0, 2:, 2:], x[0, 2:, 2:])
+    assert np.all(y[0, :2, 2:] == 0) and np.all(y[0, 2:, :2] == 0) and np.all(y[1] == 0)
+
+
 def test_no_contrastive_leaves_temperature_untouched(tiny):
     config, model, params, batch = tiny
     assert float(jnp.abs(grads_of(model, params, batch)["log_tau"])) > 0.0
@@ -235,6 +273,10 @@ def test_bad_inputs_name_the_field(tiny):
     cfg = config.copy_and_resolve_references()
     cfg.model.refine_gate = "binary"
     with pytest.raises(ValueError, match="refine_gate='binary'.*soft"):
+        validate_config(cfg)
+    cfg = config.copy_and_resolve_references()
+    cfg.model.refine_mask_input = True      # the soft gate has no cut to mask outside
+    with pytest.raises(ValueError, match="refine_mask_input=True.*refine_gate to 'hard'"):
         validate_config(cfg)
     cfg = config.copy_and_resolve_references()
     cfg.model.refine_threshold = 1.0

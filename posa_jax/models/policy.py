@@ -30,7 +30,11 @@ on the DINOv2 grid (after the resize) and is straight-through (the forward pass 
 gate, the backward pass the soft map's gradient), so the action loss still reaches the anchor
 head as it does with the soft gate, unless ``refine_stop_gradient`` stops it (then only the
 anchor loss shapes the maps). DINOv2's tokens inside the maps are computed over the whole image,
-so even a hard gate does not hide the rest of the scene from them entirely.
+so a hard gate alone does not hide the rest of the scene from them: ``refine_mask_input`` (hard
+gates only) also blanks DINOv2's input pixels, patch by patch on its own grid, wherever the gate
+is 0, so no refined token sees a patch outside the cut (only the cut itself, drawn from CLIP's
+view of the whole image, still depends on it). Decision: the blanked pixels are 0 after the
+ImageNet normalisation (its mean colour), the same in every scene.
 """
 
 from __future__ import annotations
@@ -84,6 +88,16 @@ def gate_maps(weights: jnp.ndarray, gate: str, threshold: float) -> jnp.ndarray:
         hard = (weights > cut).astype(weights.dtype)
         return weights + jax.lax.stop_gradient(hard - weights)
     raise ValueError(f"unknown refine gate {gate!r}")
+
+
+def mask_patches(x: jnp.ndarray, gate: jnp.ndarray, patch: int) -> jnp.ndarray:
+    """x [B, H, W, 3] normalised pixels, gate [B, (H/patch)*(W/patch)] row-major over the patch
+    grid -> x with every patch's pixels multiplied by its gate (a 0 gate leaves the patch at 0,
+    the normalisation's mean colour, whatever the scene showed there)."""
+    n, h, w, ch = x.shape
+    gh, gw = h // patch, w // patch
+    g = gate.reshape(n, gh, 1, gw, 1, 1).astype(x.dtype)
+    return (x.reshape(n, gh, patch, gw, patch, ch) * g).reshape(n, h, w, ch)
 
 
 def resize_maps(m: jnp.ndarray, src: tuple[int, int], dst: tuple[int, int]) -> jnp.ndarray:
@@ -147,16 +161,19 @@ class PosAPolicy(nn.Module):
         queries = f_x[:, None] if self.num_queries == 1 else jnp.stack(
             [f_x, jnp.broadcast_to(f_e, f_x.shape)], axis=1)
         logits = self.anchor_head(queries, f_i)
-        if m.vision_backbone == "dino":
-            f_v = self.dino(normalize_images(flat, IMAGENET_MEAN, IMAGENET_STD))["patch_tokens"]
-            f_v = f_v.reshape(b, c, *f_v.shape[1:])
-        else:
-            f_v = f_i
         weights = combine_maps(jax.nn.sigmoid(logits), m.refine)
         weights = resize_maps(weights, self.clip_grid, self.visual_grid)
         if m.get("refine_stop_gradient", False):
             weights = jax.lax.stop_gradient(weights)
         weights = gate_maps(weights, m.get("refine_gate", "soft"), m.get("refine_threshold", 0.5))
+        if m.vision_backbone == "dino":
+            x = normalize_images(flat, IMAGENET_MEAN, IMAGENET_STD)
+            if m.get("refine_mask_input", False):
+                x = mask_patches(x, weights.reshape(b * c, -1), m.dino.patch_size)
+            f_v = self.dino(x)["patch_tokens"]
+            f_v = f_v.reshape(b, c, *f_v.shape[1:])
+        else:
+            f_v = f_i
         refined = weights[..., None].astype(f_v.dtype) * f_v
         return dict(f_x=f_x, f_e=f_e, clip_patches=f_i, anchor_logits=logits, refined=refined,
                     refine_weights=weights)
