@@ -14,9 +14,14 @@ it, the arm at the same start). Per run it reports, pooled over the demos:
     patches kept in both scenes / kept in neither (0 when a hard gate zeroes them in both);
   - ``chunk_change``: the mean absolute change of the first chunk's joint targets (rad) between
     the two scenes with the same flow noise, beside ``chunk_noise``, the change between two
-    noise draws in the training scene: the sampler's own spread, for scale.
+    noise draws in the training scene: the sampler's own spread, for scale;
+  - ``same_kept``: the fraction of demos whose kept sets are the same in both scenes on every
+    camera, and ``chunk_change_same_kept`` the chunk change over those demos alone (NaN when
+    there is none).
 A hard gate hides the rest of the image only from the flow transformer: the DINOv2 tokens it
-keeps are computed by attention over every patch, so a change anywhere can reach them.
+keeps are computed by attention over every patch, so a change anywhere can reach them, unless
+``refine_mask_input`` blanks DINOv2's input outside the cut too. Then a demo whose kept set and
+kept pixels stay the same gets exactly the same first chunk.
 Writes JSON (``--out``, default ``experiments/results/first_chunk_change_cpu.json``).
 """
 
@@ -57,6 +62,13 @@ def relative_change(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return 0.0 if num == 0.0 else float(num / max(den, 1e-12))
 
 
+def mean_of_defined(values) -> float:
+    """The mean over the values that are not NaN; NaN (without numpy's warning) when none is."""
+    v = np.asarray(values, float)
+    v = v[~np.isnan(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
 def jaccard(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two boolean masks (1 when both are empty)."""
     union = np.logical_or(a, b).sum()
@@ -89,16 +101,21 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
         acts = [np.asarray(chunk(dict(images=jnp.asarray(v[b:b + 1]), state=state), tokens,
                                  jax.random.PRNGKey(k)))[0, :, JOINTS]
                 for v, k in ((views[0], 0), (views[1], 0), (views[0], 1))]
+        same = bool(np.array_equal(kept[0], kept[1]))
+        change = float(np.abs(acts[1] - acts[0]).mean())
         rows.append(dict(gate_mean=float(w[0].mean()), kept=float(kept[0].mean()),
                          kept_jaccard=float(np.mean([jaccard(kept[0][c], kept[1][c])
                                                      for c in range(len(w[0]))])),
                          token_change_kept=relative_change(f[0], f[1], both),
                          token_change_rest=relative_change(f[0], f[1], neither),
-                         chunk_change=float(np.abs(acts[1] - acts[0]).mean()),
-                         chunk_noise=float(np.abs(acts[2] - acts[0]).mean())))
+                         chunk_change=change,
+                         chunk_noise=float(np.abs(acts[2] - acts[0]).mean()),
+                         same_kept=float(same),
+                         chunk_change_same_kept=change if same else float("nan")))
     return dict(refine_gate=cfg.model.get("refine_gate", "soft"),
                 refine_stop_gradient=bool(cfg.model.get("refine_stop_gradient", False)),
-                demos=len(rows), **{k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]})
+                refine_mask_input=bool(cfg.model.get("refine_mask_input", False)),
+                demos=len(rows), **{k: mean_of_defined([r[k] for r in rows]) for k in rows[0]})
 
 
 def main(argv=None) -> int:

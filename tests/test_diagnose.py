@@ -167,6 +167,8 @@ def test_first_chunk_change_on_the_tiny_checkpoint(tiny_checkpoint, tmp_path, ca
     assert np.isnan(mod.relative_change(a, b, np.zeros_like(mask)))   # no patch to compare
     assert mod.jaccard(np.array([1, 1, 0, 0], bool), np.array([0, 1, 1, 0], bool)) == 1 / 3
     assert mod.jaccard(np.zeros(3, bool), np.zeros(3, bool)) == 1.0
+    assert mod.mean_of_defined([1.0, np.nan, 3.0]) == 2.0
+    assert np.isnan(mod.mean_of_defined([np.nan, np.nan]))
     run = pathlib.Path(tiny_checkpoint)
     out = tmp_path / "fcc.json"
     assert mod.main(["--runs", str(run.parent), "--data-dir", str(run.parent / "data"),
@@ -177,6 +179,9 @@ def test_first_chunk_change_on_the_tiny_checkpoint(tiny_checkpoint, tmp_path, ca
     assert 0 <= r["kept_jaccard"] <= 1 and 0 < r["gate_mean"] < 1
     assert r["chunk_noise"] > 0 and r["chunk_change"] > 0   # other noise, other light: moved
     assert r["token_change_kept"] > 0                      # the light reaches the tokens
+    assert r["same_kept"] in (0.0, 1.0) and r["refine_mask_input"] is False
+    assert (r["chunk_change_same_kept"] == r["chunk_change"] if r["same_kept"]
+            else np.isnan(r["chunk_change_same_kept"]))
     with pytest.raises(SystemExit):
         mod.main(["--runs", str(run.parent), "--data-dir", "x", "--names", "nothing"])
     assert "no trained run(s) ['nothing']" in capsys.readouterr().err
