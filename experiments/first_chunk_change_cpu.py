@@ -15,6 +15,9 @@ it, the arm at the same start). Per run it reports, pooled over the demos:
   - ``chunk_change``: the mean absolute change of the first chunk's joint targets (rad) between
     the two scenes with the same flow noise, beside ``chunk_noise``, the change between two
     noise draws in the training scene: the sampler's own spread, for scale;
+  - ``kept_redrawn``: the fraction of the patches kept in both scenes whose pixels differ at
+    all between the two first frames (the change reaching inside the cut: a distractor's edge,
+    its shadow), and ``pixel_change_kept`` their mean absolute pixel change (0-255);
   - ``same_kept``: the fraction of demos whose kept sets are the same in both scenes on every
     camera, and ``chunk_change_same_kept`` the chunk change over those demos alone (NaN when
     there is none).
@@ -62,6 +65,16 @@ def relative_change(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return 0.0 if num == 0.0 else float(num / max(den, 1e-12))
 
 
+def patch_pixel_change(a: np.ndarray, b: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two uint8 views [C, H, W, 3] -> per patch (row-major, [C, N]) whether any pixel differs
+    and the mean absolute pixel difference (0-255)."""
+    c, h, w, _ = a.shape
+    d = np.abs(a.astype(np.int16) - b.astype(np.int16)).astype(np.float32)
+    d = d.reshape(c, h // patch, patch, w // patch, patch, 3).transpose(0, 1, 3, 2, 4, 5)
+    d = d.reshape(c, (h // patch) * (w // patch), -1)
+    return d.max(axis=-1) > 0, d.mean(axis=-1)
+
+
 def mean_of_defined(values) -> float:
     """The mean over the values that are not NaN; NaN (without numpy's warning) when none is."""
     v = np.asarray(values, float)
@@ -88,6 +101,8 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
                                                    method=PosAPolicy.encode))
     chunk = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[0])
     soft = cfg.model.get("refine_gate", "soft") == "soft"
+    patch = (cfg.model.dino if cfg.model.vision_backbone == "dino" else cfg.model.clip_vision
+             ).patch_size                                   # the refined tokens' grid
     rows = []
     for b, ep in enumerate(eps):
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
@@ -101,6 +116,7 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
         acts = [np.asarray(chunk(dict(images=jnp.asarray(v[b:b + 1]), state=state), tokens,
                                  jax.random.PRNGKey(k)))[0, :, JOINTS]
                 for v, k in ((views[0], 0), (views[1], 0), (views[0], 1))]
+        redrawn, pixels = patch_pixel_change(views[0][b], views[1][b], patch)
         same = bool(np.array_equal(kept[0], kept[1]))
         change = float(np.abs(acts[1] - acts[0]).mean())
         rows.append(dict(gate_mean=float(w[0].mean()), kept=float(kept[0].mean()),
@@ -108,6 +124,8 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
                                                      for c in range(len(w[0]))])),
                          token_change_kept=relative_change(f[0], f[1], both),
                          token_change_rest=relative_change(f[0], f[1], neither),
+                         kept_redrawn=float(redrawn[both].mean()) if both.any() else np.nan,
+                         pixel_change_kept=float(pixels[both].mean()) if both.any() else np.nan,
                          chunk_change=change,
                          chunk_noise=float(np.abs(acts[2] - acts[0]).mean()),
                          same_kept=float(same),

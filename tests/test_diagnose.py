@@ -168,6 +168,12 @@ def test_first_chunk_change_on_the_tiny_checkpoint(tiny_checkpoint, tmp_path, ca
     assert mod.jaccard(np.array([1, 1, 0, 0], bool), np.array([0, 1, 1, 0], bool)) == 1 / 3
     assert mod.jaccard(np.zeros(3, bool), np.zeros(3, bool)) == 1.0
     assert mod.mean_of_defined([1.0, np.nan, 3.0]) == 2.0
+    v = np.zeros((1, 4, 4, 3), np.uint8)
+    w = v.copy()
+    w[0, 3, 0, 1] = 12                                   # one pixel of patch (1, 0) on a 2x2 grid
+    changed, mean = mod.patch_pixel_change(v, w, 2)
+    np.testing.assert_array_equal(changed, [[False, False, True, False]])
+    np.testing.assert_allclose(mean, [[0, 0, 1.0, 0]])   # 12 over the patch's 4 x 3 values
     assert np.isnan(mod.mean_of_defined([np.nan, np.nan]))
     run = pathlib.Path(tiny_checkpoint)
     out = tmp_path / "fcc.json"
@@ -180,6 +186,7 @@ def test_first_chunk_change_on_the_tiny_checkpoint(tiny_checkpoint, tmp_path, ca
     assert r["chunk_noise"] > 0 and r["chunk_change"] > 0   # other noise, other light: moved
     assert r["token_change_kept"] > 0                      # the light reaches the tokens
     assert r["same_kept"] in (0.0, 1.0) and r["refine_mask_input"] is False
+    assert r["kept_redrawn"] > 0 and r["pixel_change_kept"] > 0   # the light changes pixels
     assert (r["chunk_change_same_kept"] == r["chunk_change"] if r["same_kept"]
             else np.isnan(r["chunk_change_same_kept"]))
     with pytest.raises(SystemExit):
