@@ -118,7 +118,7 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
                 for v, k in ((views[0], 0), (views[1], 0), (views[0], 1))]
         redrawn, pixels = patch_pixel_change(views[0][b], views[1][b], patch)
         same = bool(np.array_equal(kept[0], kept[1]))
-        change = float(np.abs(acts[1] - acts[0]).mean())
+        moved = float(np.abs(acts[1] - acts[0]).mean())
         rows.append(dict(gate_mean=float(w[0].mean()), kept=float(kept[0].mean()),
                          kept_jaccard=float(np.mean([jaccard(kept[0][c], kept[1][c])
                                                      for c in range(len(w[0]))])),
@@ -126,10 +126,10 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
                          token_change_rest=relative_change(f[0], f[1], neither),
                          kept_redrawn=float(redrawn[both].mean()) if both.any() else np.nan,
                          pixel_change_kept=float(pixels[both].mean()) if both.any() else np.nan,
-                         chunk_change=change,
+                         chunk_change=moved,
                          chunk_noise=float(np.abs(acts[2] - acts[0]).mean()),
                          same_kept=float(same),
-                         chunk_change_same_kept=change if same else float("nan")))
+                         chunk_change_same_kept=moved if same else float("nan")))
     return dict(refine_gate=cfg.model.get("refine_gate", "soft"),
                 refine_stop_gradient=bool(cfg.model.get("refine_stop_gradient", False)),
                 refine_mask_input=bool(cfg.model.get("refine_mask_input", False)),
