@@ -90,18 +90,25 @@ def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, wher
 
 def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> list[str]:
     """Create the workdir; on an existing one, check its config (model keys must match) and
-    return the other keys that changed (loss, optim, train, data...; a resumed run goes on
-    with the new values, so the trainer prints them); write config and stats."""
+    its statistics (the same as ``stats``: its checkpoints normalise with them), and return
+    the other keys that changed (loss, optim, train, data...; a resumed run goes on with the
+    new values, so the trainer prints them); write config and stats."""
     os.makedirs(workdir, exist_ok=True)
     cfg_path = os.path.join(workdir, "config.json")
+    stats_path = os.path.join(workdir, "norm_stats.json")
     now, changed = config_to_dict(config), []
     if os.path.exists(cfg_path):
         saved = read_json(cfg_path)
         check_same_architecture(saved, config, workdir)
         rest = lambda d: {k: v for k, v in d.items() if k not in ARCH_SECTIONS}  # noqa: E731
         changed = config_diffs(rest(saved), rest(now))
+    if os.path.exists(stats_path) and read_json(stats_path) != json.loads(json.dumps(stats)):
+        raise ValueError(
+            f"the dataset's statistics differ from {stats_path}, those of the data this workdir "
+            "was trained on (its checkpoints normalise states and actions with them); resume "
+            "on that dataset (config.data.dir / data.name), or use a new --workdir")
     write_json(cfg_path, now)
-    write_json(os.path.join(workdir, "norm_stats.json"), stats)
+    write_json(stats_path, stats)
     return changed
 
 

@@ -131,6 +131,11 @@ def test_bad_inputs(tmp_path, data_dir):
     changed = ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     assert changed == [f"loss.flow_time_mirror: checkpoint {not cfg.loss.flow_time_mirror!r} "
                        f"vs config {cfg.loss.flow_time_mirror!r}"]
+    # statistics of another dataset are refused before anything is written
+    files = {f: (tmp_path / "w2" / f).read_text() for f in ("config.json", "norm_stats.json")}
+    with pytest.raises(ValueError, match="statistics differ from .*norm_stats.json"):
+        ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "other stats"})
+    assert files == {f: (tmp_path / "w2" / f).read_text() for f in files}
     (tmp_path / "w2" / "config.json").write_text(json.dumps(saved))    # the key missing again
     cfg.model.chunk_step_stats, cfg.model.relative_actions = True, True
     with pytest.raises(ValueError, match="model.chunk_step_stats: checkpoint '<missing>' vs "
