@@ -3,7 +3,8 @@
 Layout of a workdir::
 
     config.json              the resolved run config (written once; a resume must match it)
-    norm_stats.json          the dataset's normalisation statistics (copied at start)
+    norm_stats.json          the dataset's normalisation statistics (copied at start; a resume
+                             must match them)
     checkpoints/<step>/      last ``keep`` train states: params, optimizer, step, rng, and the
                              data iterator position (``data``) and scalars (``meta``)
     best/<step>/             params of the best validation loss so far
