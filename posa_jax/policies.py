@@ -11,8 +11,11 @@ rollout serves every checkpoint of the same architecture.
   from the open-loop part of the chunk while calling the network 3x less than every-5; chunk
   execution without replanning (30 of 30) made contact-rich grasps brittle in openpi/ACT-style
   systems. The anchor maps of the last replan are kept in the state (for videos).
-  Chunks come back in absolute units (relative chunks, ``config.model.relative_actions``, are
-  added to the observed state) with the gripper command thresholded at 0.5.
+  Chunks come back as absolute commands through ``actions.Codec`` (the loader's codec), with
+  the gripper command thresholded at 0.5. In ``ee`` mode a command is a TCP position, a
+  top-down yaw and the gripper, turned into joint targets at each executed step by one damped
+  least-squares IK step from the state of that step (the expert's controller). With
+  ``config.model.oracle`` the policy is given the target's true grasp point (privileged).
   ``prefix_steps`` = p > 0: each new chunk is sampled with its first p actions pulled onto
   the previous chunk's not yet executed ones (inpainting, ``flow.euler_sample``), re-expressed
   relative to the new observation, with the weights of ``prefix_weights``: the policy keeps
@@ -36,7 +39,7 @@ from posa_jax import actions as actions_lib
 from posa_jax.data import stats as stats_lib
 from posa_jax.models import policy as policy_lib
 from posa_jax.sim import assets
-from posa_jax.sim.expert import Expert
+from posa_jax.sim.expert import Expert, topdown_rot
 
 
 def observe_batch(env, env_states) -> dict:
@@ -46,29 +49,16 @@ def observe_batch(env, env_states) -> dict:
 
 
 def decode_chunk(acts, state, stats: dict, relative: bool, chunk_steps: bool = False):
-    """The network's normalised chunk [..., T, A] -> raw actions the env executes [..., T, A]:
-    unnormalised (``relative_action`` statistics, or the per-step ``relative_action_steps``
-    with ``chunk_steps``, then added to ``reference(state)`` of the raw observed state
-    [..., 17], when ``relative``; else the ``action`` statistics), the gripper command
-    thresholded at 0.5. The inverse of what the loader does to a demo's chunk."""
-    if relative:
-        key = "relative_action_steps" if chunk_steps else "relative_action"
-        raw = actions_lib.to_absolute(stats_lib.unnormalize(acts, stats, key), state)
-    else:
-        raw = stats_lib.unnormalize(acts, stats, "action")
-    # the demos' gripper command is binary (open 0 / closed 1): a sampled 0.6 would half-
-    # close the fingers, so it is thresholded as openpi / Octo do
-    grip = (raw[..., -1:] > 0.5).astype(raw.dtype)
-    return jnp.concatenate([raw[..., :-1], grip], axis=-1)
+    """The network's normalised joint chunk [..., T, 17] -> the raw actions the env executes
+    (``actions.Codec`` in joint mode; kept for callers that predate it)."""
+    return actions_lib.Codec("joint", stats, acts.shape[-2], relative, chunk_steps).decode(
+        acts, state)
 
 
 def encode_chunk(raw, state, stats: dict, relative: bool, chunk_steps: bool = False):
-    """Inverse of ``decode_chunk``: raw actions [..., T, A] -> the network's normalised chunk
-    relative to (when ``relative``) the raw observed state [..., 17]."""
-    if relative:
-        key = "relative_action_steps" if chunk_steps else "relative_action"
-        return stats_lib.normalize(actions_lib.to_relative(raw, state), stats, key)
-    return stats_lib.normalize(raw, stats, "action")
+    """Inverse of ``decode_chunk``."""
+    return actions_lib.Codec("joint", stats, raw.shape[-2], relative, chunk_steps).encode(
+        raw, state)
 
 
 PREFIX_SCHEDULES = ("exp", "linear", "hard")
@@ -106,40 +96,61 @@ class LearnedPolicy:
                              f" = {chunk - replan_every}] (or -1 for all of them): only that "
                              "many actions of the previous chunk are left when the next one "
                              "is sampled")
-        self.relative = bool(model.config.model.get("relative_actions", False))
-        self.chunk_steps = bool(model.config.model.get("chunk_step_stats", False))
-        if self.relative:
-            stats_lib.require_relative(stats, "the checkpoint's statistics")
-        if self.chunk_steps:
-            stats_lib.require_chunk_steps(stats, chunk, "the checkpoint's statistics")
+        self.codec = actions_lib.Codec.for_model(model.config.model, stats,
+                                                 "the checkpoint's statistics")
+        self.ee = self.codec.mode == "ee"
+        self.oracle = bool(model.config.model.get("oracle", False))
+        self.expert = Expert(env)  # its IK executes ee commands; its grasp pose feeds the oracle
         self.env, self.model, self.stats = env, model, stats
         self.k, self.flow_steps = int(replan_every), flow_steps
         self.prefix, self.schedule = int(prefix_steps), prefix_schedule
         self.weights = jnp.asarray(prefix_weights(prefix_schedule, self.prefix, chunk))
         self.name = "posa"
+        self.blank_images = False  # the image-blanked check: every camera image a flat grey
 
-    def chunk(self, params, obs: dict, tokens, rng, known=None, weights=None):
-        """obs from ``observe_batch`` -> (raw actions [B, T, A], anchor maps [B, Q, C, N]).
-        ``known`` raw actions [B, T, A] with ``weights`` [B, T, 1]: inpainted (class doc)."""
+    def chunk(self, params, obs: dict, tokens, rng, known=None, weights=None, grasp=None):
+        """obs from ``observe_batch`` -> (commands [B, T, W] (``actions.Codec``: 17-D actions,
+        or ee commands), anchor maps [B, Q, C, N]). ``known`` commands [B, T, W] with
+        ``weights`` [B, T, 1]: inpainted (class doc). ``grasp`` [B, 5]: the oracle's input."""
         state = stats_lib.normalize(obs["state"], self.stats, "state")
-        inputs = dict(images=obs["images"], tokens=tokens, state=state)
+        images = jnp.full_like(obs["images"], 128) if self.blank_images else obs["images"]
+        inputs = dict(images=images, tokens=tokens, state=state)
+        if "cam_K" in obs:  # the cameras (keypoints_3d lifts the keypoints with them)
+            inputs.update(cam_K=obs["cam_K"], cam_pose=obs["cam_pose"])
+        if self.oracle:
+            inputs["grasp_pose"] = grasp
         if known is not None:
-            known = encode_chunk(known, obs["state"], self.stats, self.relative,
-                                 self.chunk_steps)
+            known = self.codec.encode(known, obs["state"])
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,
                                               return_encoding=True, known=known,
                                               weights=weights)
         maps = jax.nn.sigmoid(enc["anchor_logits"])
-        return decode_chunk(acts, obs["state"], self.stats, self.relative,
-                            self.chunk_steps), maps
+        return self.codec.decode(acts, obs["state"]), maps
 
     def init(self, params, rng, env_states, tokens):
         b = tokens.shape[0]
         m = self.model.config.model
         q = 2 if self.model.config.loss.use_end_branch else 1
         gh = m.image_size // m.clip_vision.patch_size
-        return dict(tokens=tokens, chunk=jnp.zeros((b, m.chunk, m.action_dim), jnp.float32),
-                    maps=jnp.zeros((b, q, m.num_cameras, gh * gh), jnp.float32))
+        point, yaw = jax.vmap(self.expert.grasp_pose)(env_states)
+        grasp = jnp.concatenate([point, jnp.cos(2 * yaw)[:, None], jnp.sin(2 * yaw)[:, None]], -1)
+        return dict(tokens=tokens, chunk=jnp.zeros((b, m.chunk, self.codec.width), jnp.float32),
+                    maps=jnp.zeros((b, q, m.num_cameras, gh * gh), jnp.float32),
+                    grasp=grasp.astype(jnp.float32))
+
+    def execute(self, command, env_states):
+        """Commands [B, W] -> 17-D actions [B, 17]: as they are in joint mode; in ee mode
+        [TCP position, rot6d of the top-down yaw, one DLS IK step from the current state
+        toward that pose (``sim.expert.Expert.ik``), gripper]."""
+        if not self.ee:
+            return command
+
+        def one(cmd, st):
+            R = topdown_rot(cmd[3])
+            q = self.expert.ik(st.data, cmd[:3], R)
+            return jnp.concatenate([cmd[:3], actions_lib.rot6d_of_yaw(cmd[3]), q, cmd[4:5]])
+
+        return jax.vmap(one)(command, env_states).astype(jnp.float32)
 
     def committed(self, chunk, t):
         """The previous chunk's actions from step t on, as a full-length known chunk
@@ -154,13 +165,14 @@ class LearnedPolicy:
         def replan(_):
             known, weights = self.committed(pstate["chunk"], t) if self.prefix else (None, None)
             acts, maps = self.chunk(params, observe_batch(self.env, env_states),
-                                    pstate["tokens"], rng, known, weights)
+                                    pstate["tokens"], rng, known, weights, pstate["grasp"])
             return acts.astype(jnp.float32), maps.astype(jnp.float32)
 
         chunk, maps = jax.lax.cond(t % self.k == 0, replan,
                                    lambda _: (pstate["chunk"], pstate["maps"]), None)
         pstate = dict(pstate, chunk=chunk, maps=maps)
-        return pstate, chunk[:, t % self.k], {"maps": maps, "plan": chunk}
+        return pstate, self.execute(chunk[:, t % self.k], env_states), {"maps": maps,
+                                                                         "plan": chunk}
 
 
 class ExpertPolicy:

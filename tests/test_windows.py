@@ -179,8 +179,42 @@ def test_batch_keys_and_dtypes(written):
             "actions": (np.float32, (8, 30, 17)), "action_mask": (np.bool_, (8, 30)),
             "tokens": (np.int32, (8, 48)), "ee_pos": (np.float32, (8, 3)),
             "task_point": (np.float32, (8, 3)), "task_valid": (np.bool_, (8,)),
-            "cam_K": (np.float32, (8, 2, 3, 3)), "cam_pose": (np.float32, (8, 2, 4, 4))}
+            "cam_K": (np.float32, (8, 2, 3, 3)), "cam_pose": (np.float32, (8, 2, 4, 4)),
+            "grasp_pose": (np.float32, (8, 5))}
     assert {k: (v.dtype.type, v.shape) for k, v in batch.items()} == want
+
+
+def test_ee_action_chunks_and_grasp_pose(written, episodes):
+    """action_mode="ee": a window's chunk is the demo's TCP commands (position, yaw, gripper)
+    relative to the TCP at t, normalised per chunk step with ``ee_action_steps``; the policy's
+    codec decodes it back to the demo's commands. The oracle's grasp pose is the TCP at the
+    first close and (cos 2y, sin 2y) of the yaw commanded there."""
+    from posa_jax import actions as actions_lib
+    ds = rlds.load_dataset(written[0])
+    stats = ds.stats
+    assert np.asarray(stats[actions_lib.EE_STATS]["std"]).shape == (30, 5)
+    want = episodes[source_index(written[1])["train"][0]]
+    codec = actions_lib.Codec("ee", stats, 30)
+    prep = windows.prepare_episode(ds[0], stats, ByteTokenizer(context_length=48), codec)
+    cmd = actions_lib.ee_command(want["action"])
+    n = len(cmd)
+    for t in (0, 5, n - 2):
+        w = windows.window_at(prep, t)
+        assert w["actions"].shape == (30, 5)
+        back = codec.decode(w["actions"], want["state"][t])
+        idx, _ = windows.chunk_indices(t, n)
+        np.testing.assert_allclose(back[:, :3], cmd[idx, :3], atol=2e-6)
+        np.testing.assert_allclose(actions_lib.wrap_angle(back[:, 3] - cmd[idx, 3]), 0,
+                                   atol=2e-5)
+        np.testing.assert_array_equal(back[:, 4], cmd[idx, 4] > 0.5)
+    close = windows.first_close_index(want["gripper_closed"])
+    yaw = actions_lib.yaw_of_rot6d(want["action"][close, 3:9].astype(np.float64))
+    np.testing.assert_allclose(w["grasp_pose"], np.r_[want["ee_pos"][close], np.cos(2 * yaw),
+                                                      np.sin(2 * yaw)], atol=1e-6)
+    assert windows.first_close_index(np.array([0, 0, 1, 1, 0], bool)) == 2
+    assert windows.first_close_index(np.zeros(4, bool)) == 3
+    batch = next(iter(make_loader(written, action_mode="ee", relative=True)))
+    assert batch["actions"].shape == (8, 30, 5)
 
 
 def test_loader_epoch_covers_every_window_once(written):

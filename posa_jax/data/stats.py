@@ -6,7 +6,8 @@ checkpoint so a policy is always unnormalised with the statistics it was trained
     {"format": 1, "split": "train", "num_episodes": N, "num_steps": M, "std_floor": 1e-3,
      "state":  {"mean": [S], "std": [S], "min": [S], "max": [S], "q01": [S], "q99": [S]},
      "action": {... [A] ...},
-     "relative_action": {... [A] ...}, "relative_action_steps": {... [K][A] ...}}
+     "relative_action": {... [A] ...}, "relative_action_steps": {... [K][A] ...},
+     "ee_action_steps": {... [K][5] ...}}
 
 ``relative_action`` (``posa_jax.actions``) covers every (step t, chunk offset k) pair the loader
 builds: action[t + k] minus the state at t in action layout, for k < ``chunk``.
@@ -14,6 +15,9 @@ builds: action[t + k] minus the state at t in action layout, for k < ``chunk``.
 relative target one step ahead spreads over millimetres, one 29 steps ahead over decimetres,
 so one scale per dimension leaves the first steps of a chunk (the ones executed before the
 next replan) at a few hundredths of a unit (``config.model.chunk_step_stats``).
+``ee_action_steps`` holds the end-effector chunks of ``config.model.action_mode="ee"`` per chunk
+offset (``posa_jax.actions.ee_relative_chunks``: TCP position, yaw and gripper commands
+relative to the observed TCP).
 
 Statistics are per dimension over every step of the episodes given, in float64, then stored
 as JSON floats (``std`` is the population standard deviation, ``q01``/``q99`` the 1st/99th
@@ -72,6 +76,9 @@ def compute_stats(episodes: Sequence[Mapping[str, Any]], split: str = "train",
         out["relative_action"] = array_stats(rel.reshape(-1, rel.shape[-1]))
         out["relative_action_steps"] = array_stats(rel)
         out["relative_chunk"] = int(chunk)
+        ee = np.concatenate([actions_lib.ee_relative_chunks(s, a, chunk)
+                             for s, a in zip(states, actions)])                # [N, K, 5]
+        out[actions_lib.EE_STATS] = array_stats(ee)
     return out
 
 

@@ -5,17 +5,19 @@ width, L = tokenizer context)::
 
     images       uint8   [C, H, W, 3]  head then wrist, at step t
     state        float32 [S]           normalised (``posa_jax.data.stats.normalize``)
-    actions      float32 [K, A]        normalised actions t .. t+K-1; past the episode's end the
-                                       last action is repeated. With ``relative=True`` each is
-                                       taken relative to the state at t (``posa_jax.actions``)
-                                       and normalised with the ``relative_action`` statistics
-                                       (``chunk_steps``: ``relative_action_steps``, one mean
-                                       and scale per chunk step k)
+    actions      float32 [K, A]        the commands t .. t+K-1 through ``posa_jax.actions.Codec``
+                                       (joint: A = 17, absolute or relative to the state at t,
+                                       per-dim or per-step statistics; ee: A = 5, TCP position,
+                                       yaw and gripper relative to the TCP at t, per-step
+                                       statistics); past the episode's end the last command is
+                                       repeated
     action_mask  bool    [K]           False on those repeated (padded) steps
     tokens       int32   [L]           the tokenized instruction
     ee_pos       float32 [3]           end-effector position at t, raw world frame
     task_point   float32 [3]           ee position at the next gripper event (zeros if none)
     task_valid   bool    []            whether there is a next gripper event
+    grasp_pose   float32 [5]           the demo's grasp (``grasp_pose``): the oracle's
+                                       privileged input (``config.model.oracle``)
     cam_K        float32 [C, 3, 3]     intrinsics at t
     cam_pose     float32 [C, 4, 4]     world-from-camera at t
 
@@ -66,55 +68,58 @@ def chunk_indices(t: int, length: int, chunk: int = CHUNK) -> tuple[np.ndarray, 
     return np.minimum(steps, length - 1), steps < length
 
 
+def first_close_index(gripper_closed: np.ndarray) -> int:
+    """The first frame where the gripper closes (its grasp), or the last frame if it never
+    does."""
+    g = np.asarray(gripper_closed, np.bool_)
+    hits = np.flatnonzero(g[1:] & ~g[:-1]) + 1
+    return int(hits[0]) if hits.size else len(g) - 1
+
+
+def grasp_pose(ee_pos: np.ndarray, action: np.ndarray, gripper_closed: np.ndarray) -> np.ndarray:
+    """The demo's grasp [5]: the TCP position at its first close and (cos 2y, sin 2y) of the
+    yaw it commanded there (doubled: a parallel-jaw grasp is the same turned by pi)."""
+    c = first_close_index(gripper_closed)
+    yaw = actions_lib.yaw_of_rot6d(np.asarray(action[c, 3:9], np.float64))
+    return np.concatenate([ee_pos[c], [np.cos(2 * yaw), np.sin(2 * yaw)]]).astype(np.float32)
+
+
 def prepare_episode(ep: Mapping[str, Any], stats: Mapping[str, Any],
                     tokenizer: Callable[[Sequence[str]], np.ndarray],
-                    relative: bool = False, chunk_steps: bool = False) -> dict[str, np.ndarray]:
-    """An episode dict (arrays [T, ...]) -> what windows are cut from (normalised once;
-    ``relative``: actions and the state reference are normalised with the ``relative_action``
-    statistics so a window only subtracts, see the module doc; ``chunk_steps``: they stay raw
-    and a window normalises its chunk [K, A] with the per-step ``relative_action_steps``)."""
+                    codec: actions_lib.Codec | None = None, relative: bool = False,
+                    chunk_steps: bool = False) -> dict[str, Any]:
+    """An episode dict (arrays [T, ...]) -> what windows are cut from: the codec's commands
+    (raw), the raw state the chunk is taken relative to, the normalised state and the rest.
+    ``codec`` default: joint actions, ``relative`` / ``chunk_steps`` as the loader's."""
+    codec = codec or actions_lib.Codec("joint", stats, CHUNK, relative, chunk_steps)
     ee_pos = np.asarray(ep["ee_pos"], np.float32)
     tokens = np.asarray(tokenizer([ep["language_instruction"]]))
     if tokens.ndim != 2 or tokens.shape[0] != 1:
         raise ValueError(f"tokenizer must map a list of 1 text to [1, L]; got {tokens.shape}")
     state = np.asarray(ep["state"], np.float32)
     action = np.asarray(ep["action"], np.float32)
-    if relative and chunk_steps:
-        entry = stats["relative_action_steps"]
-        acts = {"action": action, "reference": actions_lib.reference(state),
-                "step_mean": np.asarray(entry["mean"], np.float32),
-                "step_scale": stats_lib.scale(stats, "relative_action_steps")}
-    elif relative:
-        # normalise(a[t+k] - ref(s_t)) = normalise(a[t+k]) - ref(s_t) / scale, both per episode
-        stats_lib.require_relative(stats)
-        acts = {"action": stats_lib.normalize(action, stats, "relative_action"),
-                "reference": actions_lib.reference(state)
-                / stats_lib.scale(stats, "relative_action")}
-    else:
-        acts = {"action": stats_lib.normalize(action, stats, "action")}
-    return {**acts,
+    return {
+        "codec": codec, "command": codec.command_of(action).astype(np.float32),
+        "state_raw": state,
         "head_image": np.asarray(ep["head_image"], np.uint8),
         "wrist_image": np.asarray(ep["wrist_image"], np.uint8),
         "state": stats_lib.normalize(state, stats, "state"),
         "ee_pos": ee_pos, "event": next_event_index(ep["gripper_closed"]),
+        "grasp_pose": grasp_pose(ee_pos, action, ep["gripper_closed"]),
         "cam_K": np.asarray(ep["cam_K"], np.float32),
         "cam_pose": np.asarray(ep["cam_pose"], np.float32),
         "tokens": tokens[0].astype(np.int32)}
 
 
-def window_at(prep: Mapping[str, np.ndarray], t: int, chunk: int = CHUNK) -> dict[str, np.ndarray]:
+def window_at(prep: Mapping[str, Any], t: int, chunk: int = CHUNK) -> dict[str, np.ndarray]:
     """One training window at step t of a prepared episode (keys: module docstring)."""
-    length = prep["action"].shape[0]
+    length = prep["command"].shape[0]
     if not 0 <= t < length:
         raise ValueError(f"step {t} is outside the episode's 0..{length - 1}")
     idx, mask = chunk_indices(t, length, chunk)
     event = int(prep["event"][t])
     valid = event >= 0
-    acts = prep["action"][idx]
-    if "reference" in prep:  # relative chunks (prepare_episode(relative=True))
-        acts = acts - prep["reference"][t]
-    if "step_mean" in prep:  # per-step statistics (prepare_episode(chunk_steps=True))
-        acts = (acts - prep["step_mean"][:chunk]) / prep["step_scale"][:chunk]
+    acts = prep["codec"].encode(prep["command"][idx], prep["state_raw"][t]).astype(np.float32)
     return {
         "images": np.stack([prep["head_image"][t], prep["wrist_image"][t]]),
         "state": prep["state"][t],
@@ -124,6 +129,7 @@ def window_at(prep: Mapping[str, np.ndarray], t: int, chunk: int = CHUNK) -> dic
         "ee_pos": prep["ee_pos"][t],
         "task_point": prep["ee_pos"][event] if valid else np.zeros((3,), np.float32),
         "task_valid": np.bool_(valid),
+        "grasp_pose": prep["grasp_pose"],
         "cam_K": prep["cam_K"][t],
         "cam_pose": prep["cam_pose"][t]}
 
@@ -165,7 +171,8 @@ class WindowLoader:
     are the same either way. ``block_episodes``: see the module docstring (None: all episodes
     stay decoded in memory, a full shuffle). ``num_epochs``: None iterates forever.
     ``relative``: action chunks relative to the state at t (``config.model.relative_actions``);
-    ``chunk_steps``: normalised per chunk step (``config.model.chunk_step_stats``).
+    ``chunk_steps``: normalised per chunk step (``config.model.chunk_step_stats``);
+    ``action_mode``: "joint" or "ee" (``posa_jax.actions.Codec``: what a chunk holds).
     ``num_shards``/``shard_index`` (multi-host: ``jax.process_count()``/``process_index()``):
     every host walks the same global order in global batches of ``batch_size * num_shards``
     and takes its own ``batch_size`` slice, so the position (and a checkpoint) is the same on
@@ -180,7 +187,7 @@ class WindowLoader:
                  block_episodes: int | None = 16, prefetch: int = 2,
                  num_epochs: int | None = None, decode_threads: int = 0,
                  num_shards: int = 1, shard_index: int = 0, relative: bool = False,
-                 chunk_steps: bool = False):
+                 chunk_steps: bool = False, action_mode: str = "joint"):
         if batch_size < 1 or chunk < 1:
             raise ValueError(f"batch_size ({batch_size}) and chunk ({chunk}) must be >= 1")
         if not 0 <= shard_index < num_shards:
@@ -192,14 +199,8 @@ class WindowLoader:
                              "a full batch)")
         self.num_shards, self.shard_index = int(num_shards), int(shard_index)
         stats_lib.validate_stats(stats)
-        if relative:
-            stats_lib.require_relative(stats)
-        if chunk_steps:
-            if not relative:
-                raise ValueError("chunk_steps=True normalises relative chunks; it needs "
-                                 "relative=True (config.model.relative_actions)")
-            stats_lib.require_chunk_steps(stats, int(chunk))
-        self.relative, self.chunk_steps = bool(relative), bool(chunk_steps)
+        self.codec = actions_lib.Codec(action_mode, stats, int(chunk), relative, chunk_steps)
+        self.relative, self.chunk_steps = self.codec.relative, self.codec.chunk_steps
         self.dataset, self.tokenizer, self.stats = dataset, tokenizer, stats
         self.batch_size, self.chunk, self.seed = int(batch_size), int(chunk), int(seed)
         self.shuffle, self.drop_remainder = bool(shuffle), bool(drop_remainder)
@@ -246,7 +247,7 @@ class WindowLoader:
         prep = self._cache.get(i)
         if prep is None:
             prep = prepare_episode(self._decoder.get(i), self.stats, self.tokenizer,
-                                   self.relative, self.chunk_steps)
+                                   self.codec)
             self._cache[i] = prep
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
