@@ -73,6 +73,15 @@ def base_config() -> ml_collections.ConfigDict:
     # relative chunks normalised per chunk step k (stats ``relative_action_steps``), not one
     # scale per dimension: the executed first steps then span the unit range the later ones do
     m.chunk_step_stats = False
+    # "joint": the 17-D action, executed as joint targets; "ee": TCP position + top-down yaw +
+    # gripper relative to the observed TCP, per-step statistics, executed through IK
+    # (posa_jax.actions.Codec)
+    m.action_mode = "joint"
+    m.position_code = False        # fixed 2-D sin-cos code on the refined tokens (after M)
+    m.keypoints = False            # soft-argmax + peak tokens read off the anchor maps
+    m.keypoints_3d = False         # ... with their rays' world points (camera K and pose)
+    m.oracle = False               # privileged: the target's grasp point as a token (diagnostic)
+    m.oracle_yaw = True            # ... and its grasp yaw (False: the position alone)
     m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
@@ -89,8 +98,9 @@ def base_config() -> ml_collections.ConfigDict:
                                embed_dim=32)
     m.dino = vit_config("dinov2", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64)
     m.anchor = ml_collections.ConfigDict(dict(dim=32, num_heads=2, bias_init=-2.0))
+    # adaln: tau and the non-visual tokens also modulate every block (adaLN-Zero; ours)
     m.flow = ml_collections.ConfigDict(dict(width=32, depth=2, num_heads=2, mlp_ratio=4,
-                                            dropout=0.0, causal=False))
+                                            dropout=0.0, causal=False, adaln=False))
 
     # Local Hugging Face folders (configs/paper.py); empty = random initialisation.
     c.pretrained = ml_collections.ConfigDict(dict(clip="", dino=""))
@@ -116,6 +126,9 @@ def base_config() -> ml_collections.ConfigDict:
     # the CPU models it learns far less of the scene (experiments/results/flow_time_cpu.json).
     lo.flow_time_mirror = True
     lo.flow_steps = 10             # Euler steps at inference
+    # ours: |soft-argmax of the maps - the projected target point|, added to L_anchor with this
+    # weight (0: off, the paper's loss)
+    lo.keypoint_weight = 0.0
     # Ablations (paper Table 4): each switch removes one piece from the computed graph.
     lo.use_anchor_loss = True
     lo.use_contrastive = True
@@ -138,7 +151,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict()
     c.data.dir = "data_dir"        # TFDS data dir written by `python -m posa_jax.data.generate`
     c.data.name = "posa_sim_grasp"
-    c.data.block_episodes = 16     # shuffle block (episodes decoded together)
+    c.data.block_episodes = 16     # shuffle block (episodes decoded together); 0: full shuffle
     c.data.prefetch = 2            # batches built ahead by a host thread
     c.data.decode_threads = 0      # threads decoding episodes ahead (0: in the batch thread)
 
@@ -156,6 +169,10 @@ def base_config() -> ml_collections.ConfigDict:
     t.wandb_project = "posa-jax"
     t.distributed = False          # multi-host: jax.distributed.initialize() first
     t.max_seconds = 0.0            # > 0: checkpoint and stop after this long (resume later)
+    # > 0: the schedule in epochs of the training windows: num_steps and optim.total_steps
+    # become ceil(num_epochs * windows / batch_size) (the resolved values are saved)
+    t.num_epochs = 0.0
+    t.ema_decay = 0.0              # > 0: an EMA of the weights is kept and exported
     return c
 
 
@@ -215,6 +232,13 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if m.get("chunk_step_stats", False) and not m.relative_actions:
         raise ValueError("config.model.chunk_step_stats=True normalises relative action "
                          "chunks per step; set config.model.relative_actions=True as well")
+    from posa_jax.actions import ACTION_MODES
+    if m.get("action_mode", "joint") not in ACTION_MODES:
+        raise ValueError(f"config.model.action_mode={m.action_mode!r}; valid: "
+                         f"{', '.join(ACTION_MODES)}")
+    if not 0.0 <= cfg.train.get("ema_decay", 0.0) < 1.0:
+        raise ValueError(f"config.train.ema_decay={cfg.train.ema_decay!r} must be in [0, 1) "
+                         f"(0: no EMA)")
     if m.vision_backbone not in BACKBONES:
         raise ValueError(f"config.model.vision_backbone={m.vision_backbone!r}; valid: {BACKBONES}")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):

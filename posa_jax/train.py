@@ -49,12 +49,25 @@ def shard_batch(batch: dict, sharding: NamedSharding) -> dict:
     return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
 
 
-def initial_state(params, tx, seed: int, sharding: NamedSharding):
+def initial_state(params, tx, seed: int, sharding: NamedSharding, ema: bool = False):
     """The step-0 TrainState, placed with ``sharding``. One compiled program: built eagerly,
     each of the optimizer state's hundreds of leaves costs a dispatch and, on a GPU, a small
     compile of its own."""
-    return jax.jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(seed)),
+    return jax.jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(seed), ema),
                    out_shardings=sharding)(params)
+
+
+def resolve_epochs(config, windows: int, batch_size: int) -> None:
+    """``config.train.num_epochs`` > 0: sets ``train.num_steps`` and ``optim.total_steps`` to
+    ceil(num_epochs * windows / batch_size) in place (the saved config holds the result)."""
+    epochs = float(config.train.get("num_epochs", 0.0))
+    if epochs <= 0:
+        return
+    steps = int(math.ceil(epochs * windows / batch_size))
+    config.train.num_steps = steps
+    config.optim.total_steps = steps
+    print(f"[train] {epochs:g} epochs of {windows} windows at batch {batch_size}: "
+          f"{steps} steps", file=sys.stderr)
 
 
 def build_model_and_params(config, tokenizer):
@@ -73,12 +86,13 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
     rlds.check_compatible(ds, m.image_size, m.action_dim, m.num_cameras, m.state_dim)
     loader = WindowLoader(ds, tokenizer, ds.stats, per_host_batch, chunk=m.chunk,
                           seed=config.seed, shuffle=shuffle,
-                          block_episodes=config.data.block_episodes,
+                          block_episodes=config.data.block_episodes or None,
                           prefetch=config.data.prefetch, num_shards=jax.process_count(),
                           decode_threads=int(config.data.decode_threads),
                           shard_index=jax.process_index(),
                           relative=bool(config.model.relative_actions),
-                          chunk_steps=bool(config.model.get("chunk_step_stats", False)))
+                          chunk_steps=bool(config.model.get("chunk_step_stats", False)),
+                          action_mode=str(config.model.get("action_mode", "joint")))
     return ds, loader
 
 
@@ -126,7 +140,7 @@ def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> float:
     loader.load_state_dict({"epoch": 0, "index": 0})
     vals = []
     for i, batch in zip(range(num_batches), iter(loader)):
-        vals.append(float(eval_fn(state.params, shard_batch(batch, sharding), i)))
+        vals.append(float(eval_fn(state.eval_params, shard_batch(batch, sharding), i)))
     return float(np.mean(vals)) if vals else float("nan")
 
 
@@ -145,6 +159,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     tokenizer = make_tokenizer(config)
     train_ds, loader = open_data(config, tokenizer, "train", True, per_host)
     stats = train_ds.stats
+    resolve_epochs(config, loader.num_windows, gbs)
     val_loader = None
     try:
         _, val_loader = open_data(config, tokenizer, "val", False, per_host)
@@ -156,7 +171,8 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     tx = make_optimizer(config.optim, params)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
-    state = initial_state(params, tx, config.seed, repl)
+    state = initial_state(params, tx, config.seed, repl,
+                          ema=float(config.train.get("ema_decay", 0.0)) > 0)
     step_fn = jax.jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
                       out_shardings=(repl, repl), donate_argnums=0)
 
@@ -214,7 +230,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
                     scalars.write(done, {"val/loss": vl})
                     history.append({"step": done, "val_loss": vl})
                     if math.isfinite(vl):
-                        ckpts.save_best(done, state.params, vl)
+                        ckpts.save_best(done, state.eval_params, vl)
                 if out_of_time:
                     stopped_at = done
                     print(f"[train] time budget of {config.train.max_seconds} s used; stopped at "
@@ -230,7 +246,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
         scalars.close()
         if bar is not None:
             bar.close()
-    export = ckpt_lib.export_params(workdir, jax.device_get(state.params)) \
+    export = ckpt_lib.export_params(workdir, jax.device_get(state.eval_params)) \
         if jax.process_index() == 0 else None
     summary = dict(workdir=os.path.abspath(workdir), steps=stopped_at or total,
                    finished=stopped_at is None, resumed_from=start,

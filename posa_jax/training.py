@@ -8,6 +8,8 @@
   computed from the step counter inside the step, so both stages share one compiled function.
 - Mixed precision: parameters and optimizer state are float32; ``config.train.compute_dtype``
   sets the modules' compute dtype (bf16 matmuls, float32 losses).
+- EMA weights (``config.train.ema_decay`` > 0) are kept in the state, and they are what is
+  validated, kept as best and exported.
 - The step's randomness is ``fold_in(state.rng, state.step)``: a resumed run draws exactly the
   numbers an uninterrupted one would.
 """
@@ -30,6 +32,12 @@ class TrainState:
     params: Any
     opt_state: Any
     rng: jax.Array           # base key; the step's key is fold_in(rng, step)
+    ema: Any = None          # EMA of params (config.train.ema_decay > 0), else None
+
+    @property
+    def eval_params(self):
+        """The weights to evaluate and export: the EMA when kept, else the params."""
+        return self.params if self.ema is None else self.ema
 
 
 def learning_rate(optim) -> optax.Schedule:
@@ -63,9 +71,16 @@ def make_optimizer(optim, params) -> optax.GradientTransformation:
     return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
 
 
-def init_train_state(params, tx: optax.GradientTransformation, rng: jax.Array) -> TrainState:
+def init_train_state(params, tx: optax.GradientTransformation, rng: jax.Array,
+                     ema: bool = False) -> TrainState:
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                      rng=rng)
+                      rng=rng, ema=jax.tree.map(jnp.copy, params) if ema else None)
+
+
+def ema_update(ema, params, decay: float, step):
+    """One EMA step with the usual warm-up: rate min(decay, (1 + step) / (10 + step))."""
+    d = jnp.minimum(decay, (1.0 + step) / (10.0 + step)).astype(jnp.float32)
+    return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
 
 
 def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
@@ -86,7 +101,9 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
         metrics = dict(metrics, grad_norm=optax.tree.norm(grads), lr=schedule(state.step),
                        anchor_stage=1.0 - action_weight)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
-        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+        ema = None if state.ema is None else ema_update(
+            state.ema, params, float(config.train.get("ema_decay", 0.0)), state.step)
+        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state, ema=ema)
         return new, metrics
 
     return step

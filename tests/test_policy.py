@@ -305,3 +305,34 @@ def test_paper_config_policy_call_cpu():
                           shapes, obs)
     assert acts.shape == (1, 30, 17) and acts.dtype == jnp.float32
     assert model.clip_grid == (14, 14) and model.visual_grid == (16, 16)
+
+
+def test_grasp_recipe_switches(tiny):
+    """The switches of configs/cpu_grasp.py on the tiny model: ee chunks [B, 30, 5], keypoint and
+    oracle tokens in the memory, adaLN-Zero (a zero-initialised modulation: at init the
+    blocks' outputs equal the plain ones'), the keypoint loss; the oracle's chunk depends on its
+    privileged grasp pose; an oracle without one is refused with the field named."""
+    config, _, _, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.model.action_mode, cfg.model.keypoints, cfg.model.position_code = "ee", True, True
+    cfg.model.oracle, cfg.model.flow.adaln, cfg.loss.keypoint_weight = True, True, 1.0
+    validate_config(cfg)
+    model, params = build(cfg)
+    assert params["flow"]["head"]["kernel"].shape[-1] == 5
+    # memory: 2 cameras x 16 tokens + text + state + 2 queries x 2 cameras + oracle
+    assert params["flow"]["memory_pos"].shape[0] == 1 + 32 + 1 + 1 + 4 + 1
+    assert not np.any(np.asarray(params["flow"]["block0"]["adaln"]["kernel"]))
+    grasp = jnp.asarray(np.random.default_rng(0).normal(size=(8, 5)), jnp.float32)
+    b = dict(batch, actions=batch["actions"][..., :5], grasp_pose=grasp)
+    loss, metrics = P.compute_loss(model, params, b, jax.random.key(0))
+    assert np.isfinite(float(loss)) and float(metrics["keypoint"]) > 0
+    obs = {k: b[k][:2] for k in P.OBS_KEYS + ("grasp_pose",)}
+    key = jax.random.key(3)
+    out = P.sample_actions(model, params, obs, key)
+    assert out.shape == (2, 30, 5)
+    trained = jax.tree.map(lambda x: x + 0.05, params)   # non-zero modulation and head
+    moved = dict(obs, grasp_pose=obs["grasp_pose"] + 1.0)
+    assert not np.allclose(P.sample_actions(model, trained, obs, key),
+                           P.sample_actions(model, trained, moved, key))
+    with pytest.raises(ValueError, match="missing input 'grasp_pose'|grasp_pose"):
+        P.sample_actions(model, params, {k: obs[k] for k in P.OBS_KEYS}, key)

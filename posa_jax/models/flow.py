@@ -14,6 +14,11 @@ The last block's cross-attention weights averaged over heads are sown into the
 Time convention (paper): x_tau = (1 - tau) z0 + tau A, tau = 0 is noise and tau = 1 data;
 ``euler_sample`` integrates dx/dtau = v from 0 to 1 in equal steps.
 
+Conditioning (``adaln``, ours; off by default): besides the time token in the memory, tau's
+embedding plus a Dense of the last ``global_tokens`` observation tokens (the state, keypoint
+and oracle tokens) scale, shift and gate every sub-layer (adaLN-Zero, as in DiT); the memory
+cache is then not used, since the condition needs the observation tokens.
+
 Observation memory cache: the memory's LayerNorm is per token, so every memory token but the
 time token is the same at each of the sampler's steps, and so are their cross-attention keys
 and values. ``FlowTransformer(None, None, obs_tokens, memory_only=True)`` computes those once
@@ -74,7 +79,10 @@ class Attention(nn.Module):
 
 
 class DecoderBlock(nn.Module):
-    """Pre-norm block: self-attention, cross-attention to memory, MLP. x [B,T,D], mem [B,S,D]."""
+    """Pre-norm block: self-attention, cross-attention to memory, MLP. x [B,T,D], mem [B,S,D].
+    With ``cond`` [B, D] (adaLN-Zero, DiT): each of the three sub-layers' LayerNorm output is
+    scaled and shifted, and its residual gated, by a Dense of SiLU(cond) initialised at zero
+    (the block starts as the identity)."""
 
     num_heads: int
     mlp_ratio: int = 4
@@ -85,28 +93,42 @@ class DecoderBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, mem, deterministic: bool = True, cached=None,
-                 memory_only: bool = False):
+                 memory_only: bool = False, cond=None):
         """``memory_only``: the cross-attention (keys, values) of ``mem`` (x unused); else the
         block's output, with ``cached`` memory keys/values appended after ``mem``'s own."""
         cross = Attention(self.num_heads, self.dtype, name="cross_attn")
         if memory_only:
             return cross(mem, mem, kv_only=True)
         t = x.shape[1]
+        d = x.shape[-1]
         mask = jnp.tril(jnp.ones((t, t), bool))[None, None] if self.causal else None
         drop = nn.Dropout(self.dropout, deterministic=deterministic)
-        h = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
+        if cond is None:
+            mod = [(0.0, 0.0, 1.0)] * 3
+            ln = lambda name: nn.LayerNorm(dtype=self.dtype, name=name)  # noqa: E731
+        else:
+            m = nn.Dense(9 * d, dtype=self.dtype, name="adaln", kernel_init=nn.initializers.zeros)(
+                nn.silu(cond))[:, None]                                       # [B, 1, 9D]
+            parts = jnp.split(m, 9, axis=-1)
+            mod = [(parts[3 * i], parts[3 * i + 1], parts[3 * i + 2]) for i in range(3)]
+            ln = lambda name: nn.LayerNorm(dtype=self.dtype, name=name,  # noqa: E731
+                                           use_scale=False, use_bias=False)
+
+        def norm(name, i, y):
+            shift, scale, _ = mod[i]
+            return ln(name)(y) * (1.0 + scale) + shift
+
+        h = norm("ln1", 0, x)
         h, _ = Attention(self.num_heads, self.dtype, name="self_attn")(h, h, mask)
-        x = x + drop(h)
-        h, w = cross(nn.LayerNorm(dtype=self.dtype, name="ln2")(x), mem,
-                     return_weights=self.sow_cross, cached=cached)
+        x = x + mod[0][2] * drop(h)
+        h, w = cross(norm("ln2", 1, x), mem, return_weights=self.sow_cross, cached=cached)
         if self.sow_cross:
             self.sow("intermediates", "cross_attn_weights", w)
-        x = x + drop(h)
-        d = x.shape[-1]
-        h = nn.LayerNorm(dtype=self.dtype, name="ln3")(x)
+        x = x + mod[1][2] * drop(h)
+        h = norm("ln3", 2, x)
         h = nn.Dense(self.mlp_ratio * d, dtype=self.dtype, name="fc1")(h)
         h = nn.Dense(d, dtype=self.dtype, name="fc2")(nn.gelu(h))
-        return x + drop(h)
+        return x + mod[2][2] * drop(h)
 
 
 class FlowTransformer(nn.Module):
@@ -124,6 +146,8 @@ class FlowTransformer(nn.Module):
     mlp_ratio: int = 4
     dropout: float = 0.0
     causal: bool = False
+    adaln: bool = False       # adaLN-Zero conditioning on tau and the global tokens
+    global_tokens: int = 0    # the last this-many observation tokens (state, keypoints, oracle)
     dtype: Any = jnp.float32
 
     def _block(self, i: int) -> DecoderBlock:
@@ -157,6 +181,14 @@ class FlowTransformer(nn.Module):
         temb = timestep_embedding(tau, d)
         temb = nn.Dense(d, dtype=self.dtype, name="time_fc2")(
             nn.gelu(nn.Dense(4 * d, dtype=self.dtype, name="time_fc1")(temb)))
+        cond = None
+        if self.adaln:
+            if self.global_tokens and obs_tokens is None:
+                raise ValueError("adaln with global_tokens needs obs_tokens (no memory cache)")
+            cond = temb
+            if self.global_tokens:
+                g = obs_tokens[:, -self.global_tokens:].reshape(b, -1)
+                cond = cond + nn.Dense(d, dtype=self.dtype, name="cond_proj")(g)
         mem_t = mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))
         mem = mem_t if memory is not None else jnp.concatenate(
             [mem_t.astype(mem_obs.dtype), mem_obs], axis=1)
@@ -165,7 +197,7 @@ class FlowTransformer(nn.Module):
         x = x + pos.astype(x.dtype)
         for i in range(self.depth):
             x = self._block(i)(x, mem, deterministic,
-                               cached=None if memory is None else memory[i])
+                               cached=None if memory is None else memory[i], cond=cond)
         x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
 

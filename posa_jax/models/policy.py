@@ -21,6 +21,19 @@ union of the two supervised regions; the probabilistic OR keeps gradients to bot
 ``vision_backbone="clip"`` (the paper's LIBERO variant) F_ref = M * F_I and no DINOv2 is built.
 Gradients of the action loss flow through M into the anchor head (the paper does not stop them).
 
+Position and keypoints (ours, not the paper's; ``experiments``' ablations say what they do):
+``position_code`` adds a fixed unit-scale 2-D sin-cos code of each refined token's patch after
+the projection of F_ref, so the map M, which multiplies F_DINO, cannot scale it away (the
+paper's tokens know their place only through learned embeddings initialised at 0.02).
+``keypoints`` adds one token per query and camera read off the anchor logits: the spatial
+soft-argmax (u, v) and the peak (Diffusion Policy's spatial-softmax keypoints, here fed by
+supervised maps), behind a stop-gradient so that only the anchor loss shapes the maps;
+``keypoints_3d`` adds to each the world point of the camera's ray through it on the plane
+z = 3 cm and the two cameras' triangulation (``lift_keypoints``, from the calibrated K and pose
+the anchor targets are projected with).
+``oracle`` (a diagnostic, privileged) adds the target's true grasp point and yaw as a token: the same
+policy and recipe with perception solved.
+
 Gates (``config.model.refine_gate``): "soft" (the paper's F_ref = M * F_DINO) and two hard
 ones, an experiment of ours, not the paper's: "hard" F_ref = 1[M > refine_threshold] * F_DINO and
 "hard_relative" F_ref = 1[M > refine_threshold * max(M)] * F_DINO (the max over one camera's
@@ -46,6 +59,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
+from posa_jax import actions as actions_lib
 from posa_jax import anchors, losses
 from posa_jax.models.anchor import AnchorHead
 from posa_jax.models.flow import FlowTransformer, euler_sample
@@ -109,6 +123,66 @@ def resize_maps(m: jnp.ndarray, src: tuple[int, int], dst: tuple[int, int]) -> j
     return out.reshape(b, c, dst[0] * dst[1])
 
 
+def position_code(grid: tuple[int, int], dim: int) -> jnp.ndarray:
+    """Fixed 2-D sin-cos code [gh*gw, dim] of a row-major patch grid, unit amplitude: the first
+    half of the channels encode the column, the second the row, each as sin/cos pairs of
+    geometric frequencies (1 .. gh/2 cycles over the grid)."""
+    gh, gw = grid
+    quarter = max(dim // 4, 1)
+    freqs = jnp.pi * jnp.exp(jnp.linspace(0.0, jnp.log(max(max(gh, gw) / 2.0, 1.0)), quarter))
+    ys, xs = jnp.meshgrid((jnp.arange(gh) + 0.5) / gh * 2 - 1, (jnp.arange(gw) + 0.5) / gw * 2 - 1,
+                          indexing="ij")
+    ax = xs.reshape(-1, 1) * freqs[None]
+    ay = ys.reshape(-1, 1) * freqs[None]
+    code = jnp.concatenate([jnp.sin(ax), jnp.cos(ax), jnp.sin(ay), jnp.cos(ay)], -1)
+    return jnp.pad(code, ((0, 0), (0, dim - code.shape[-1])))
+
+
+def keypoints(logits: jnp.ndarray, grid: tuple[int, int]) -> jnp.ndarray:
+    """Anchor logits [B, Q, C, N] over a row-major grid -> keypoints [B, Q, C, 3]: the spatial
+    soft-argmax (u, v) in [-1, 1] (patch centres; u along columns, v along rows) of
+    softmax_N(logits), and the map's peak sigmoid(max logit) (how sure the head is)."""
+    gh, gw = grid
+    ys, xs = jnp.meshgrid((jnp.arange(gh) + 0.5) / gh * 2 - 1, (jnp.arange(gw) + 0.5) / gw * 2 - 1,
+                          indexing="ij")
+    p = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+    u = jnp.sum(p * xs.reshape(-1), -1)
+    v = jnp.sum(p * ys.reshape(-1), -1)
+    peak = jax.nn.sigmoid(logits.astype(jnp.float32).max(-1))
+    return jnp.stack([u, v, peak], -1)
+
+
+def lift_keypoints(kp: jnp.ndarray, K: jnp.ndarray, pose: jnp.ndarray, size: int,
+                   plane_z: float) -> jnp.ndarray:
+    """Keypoints [B, Q, C, 3] (u, v in [-1, 1], peak) with the cameras' intrinsics K [B, C, 3, 3]
+    and world-from-camera poses [B, C, 4, 4] (OpenCV) -> world points [B, Q, C + 1, 3]: each
+    camera's ray through its keypoint cut with the horizontal plane z = ``plane_z``, then the
+    midpoint of the closest points of the first two cameras' rays (their triangulation)."""
+    uv = (kp[..., :2] + 1.0) * 0.5 * size                                      # pixels
+    pix = jnp.concatenate([uv, jnp.ones_like(uv[..., :1])], -1)                # [B,Q,C,3]
+    kinv = jnp.linalg.inv(K.astype(jnp.float32))[:, None]                      # [B,1,C,3,3]
+    rot, origin = pose[:, None, :, :3, :3], pose[:, None, :, :3, 3]
+    d = jnp.einsum("bqcij,bqcj->bqci", rot, jnp.einsum("bqcij,bqcj->bqci", kinv, pix))
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    dz = jnp.where(jnp.abs(d[..., 2]) < 1e-3, -1e-3, d[..., 2])
+    s = jnp.clip((plane_z - origin[..., 2]) / dz, 0.0, 5.0)
+    on_plane = origin + s[..., None] * d                                       # [B,Q,C,3]
+    o1, o2, d1, d2 = origin[:, :, 0], origin[:, :, 1], d[:, :, 0], d[:, :, 1]
+    w = o1 - o2
+    b = jnp.sum(d1 * d2, -1)
+    e1, e2 = jnp.sum(d1 * w, -1), jnp.sum(d2 * w, -1)
+    den = jnp.maximum(1.0 - b * b, 1e-6)
+    t1 = jnp.clip((b * e2 - e1) / den, 0.0, 5.0)
+    t2 = jnp.clip((e2 - b * e1) / den, 0.0, 5.0)
+    tri = 0.5 * (o1 + t1[..., None] * d1 + o2 + t2[..., None] * d2)            # [B,Q,3]
+    return jnp.concatenate([on_plane, tri[:, :, None]], axis=2)
+
+
+# The oracle's privileged grasp point is centred and scaled with the table's extent (metres).
+ORACLE_CENTER = (0.46, 0.0, 0.03)
+ORACLE_SCALE = (0.2, 0.25, 0.03)
+
+
 class PosAPolicy(nn.Module):
     """The PosA-VLA policy. ``config`` is the run config (model and loss sections are read);
     ``end_query_tokens`` the tokenized end-effector query (``config.model.end_query``)."""
@@ -132,7 +206,17 @@ class PosAPolicy(nn.Module):
         self.state_proj = nn.Dense(w, dtype=self.dtype)
         self.camera_embed = self.param("camera_embed", nn.initializers.normal(0.02),
                                        (m.num_cameras, w))
-        self.flow = FlowTransformer(m.action_dim, m.chunk, dtype=self.dtype, **m.flow)
+        q_c = self.num_queries * m.num_cameras
+        global_tokens = 1 + int(m.get("state_token", True)) + q_c * int(
+            m.get("keypoints", False)) + int(m.get("oracle", False))  # all but the visual ones
+        self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk, dtype=self.dtype,
+                                    global_tokens=global_tokens, **m.flow)
+        if m.get("keypoints", False):
+            self.keypoint_proj = nn.Dense(w, dtype=self.dtype)
+            self.keypoint_embed = self.param("keypoint_embed", nn.initializers.normal(0.02),
+                                             (self.num_queries * m.num_cameras, w))
+        if m.get("oracle", False):
+            self.oracle_proj = nn.Dense(w, dtype=self.dtype)
         self.log_tau = self.param("log_tau", nn.initializers.constant(lo.log_tau_init), ())
 
     # -- grids -------------------------------------------------------------------------------
@@ -178,20 +262,50 @@ class PosAPolicy(nn.Module):
         return dict(f_x=f_x, f_e=f_e, clip_patches=f_i, anchor_logits=logits, refined=refined,
                     refine_weights=weights)
 
-    def observation_tokens(self, images, tokens, state) -> jnp.ndarray:
-        """-> obs tokens [B, C*Nd + 2, W] (and the encoder outputs, see ``encode``)."""
+    def observation_tokens(self, images, tokens, state, grasp_pose=None,
+                           cams=None) -> jnp.ndarray:
+        """-> obs tokens [B, S, W] (and the encoder outputs, see ``encode``); S = C*Nd visual
+        + 1 text + 1 state (``state_token``) + Q*C keypoints (``keypoints``) + 1 oracle
+        (``oracle``: ``grasp_pose`` [B, 5], required then)."""
         enc = self.encode(images, tokens)
-        return self._obs_from(enc, state), enc
+        return self._obs_from(enc, state, grasp_pose, cams), enc
 
-    def _obs_from(self, enc, state):
+    def _obs_from(self, enc, state, grasp_pose=None, cams=None):
         m = self.config.model
         vis = self.visual_proj(enc["refined"]) + self.camera_embed[None, :, None].astype(
             self.dtype)
+        if m.get("position_code", False):  # fixed, unit scale, after the gate: M cannot erase it
+            vis = vis + position_code(self.visual_grid, vis.shape[-1])[None, None].astype(
+                vis.dtype)
         b = vis.shape[0]
         vis = vis.reshape(b, -1, vis.shape[-1])
         parts = [vis, self.text_proj(enc["f_x"])[:, None].astype(vis.dtype)]
         if m.get("state_token", True):
             parts.append(self.state_proj(state.astype(jnp.float32))[:, None].astype(vis.dtype))
+        if m.get("keypoints", False):
+            # read off the supervised maps; the anchor loss alone shapes them (stop-gradient)
+            kp = keypoints(jax.lax.stop_gradient(enc["anchor_logits"]), self.clip_grid)
+            q, c = kp.shape[1], kp.shape[2]
+            parts_kp = [kp, jnp.sin(jnp.pi * kp[..., :2]), jnp.cos(jnp.pi * kp[..., :2])]
+            if m.get("keypoints_3d", False):
+                if cams is None:
+                    raise ValueError("config.model.keypoints_3d=True needs the cameras: "
+                                     "'cam_K' [B, C, 3, 3] and 'cam_pose' [B, C, 4, 4]")
+                pts = lift_keypoints(kp, cams[0], cams[1], m.image_size, ORACLE_CENTER[2])
+                pts = (pts - jnp.asarray(ORACLE_CENTER)) / jnp.asarray(ORACLE_SCALE)
+                tri = jnp.broadcast_to(pts[:, :, c:], (b, q, c, 3))
+                parts_kp += [pts[:, :, :c, :2], tri]
+            code = jnp.concatenate(parts_kp, -1).reshape(b, q * c, -1)     # [B, Q*C, F]
+            parts.append((self.keypoint_proj(code) + self.keypoint_embed[None]).astype(vis.dtype))
+        if m.get("oracle", False):
+            if grasp_pose is None:
+                raise ValueError("config.model.oracle=True needs the privileged 'grasp_pose' "
+                                 "[B, 5] input (the target's grasp point in metres, then "
+                                 "cos and sin of twice its grasp yaw)")
+            g = grasp_pose.astype(jnp.float32)
+            g = jnp.concatenate([(g[:, :3] - jnp.asarray(ORACLE_CENTER)) / jnp.asarray(
+                ORACLE_SCALE), g[:, 3:] * float(m.get("oracle_yaw", True))], -1)
+            parts.append(self.oracle_proj(g)[:, None].astype(vis.dtype))
         return jnp.concatenate(parts, axis=1)
 
     def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True, memory=None):
@@ -203,8 +317,9 @@ class PosAPolicy(nn.Module):
         """obs [B, S, W] -> the flow transformer's observation keys/values (``models.flow``)."""
         return self.flow(None, None, obs_tokens, memory_only=True)
 
-    def __call__(self, images, tokens, state, x_tau, tau, deterministic: bool = True):
-        obs, enc = self.observation_tokens(images, tokens, state)
+    def __call__(self, images, tokens, state, x_tau, tau, deterministic: bool = True,
+                 grasp_pose=None, cams=None):
+        obs, enc = self.observation_tokens(images, tokens, state, grasp_pose, cams)
         return self.velocity(x_tau, tau, obs, deterministic), enc
 
     def loss_terms(self, batch: dict, z0: jnp.ndarray, tau: jnp.ndarray,
@@ -213,7 +328,9 @@ class PosAPolicy(nn.Module):
 
         Returns dict(action, focal, contrastive) scalars plus diagnostics."""
         m, lo = self.config.model, self.config.loss
-        obs, enc = self.observation_tokens(batch["images"], batch["tokens"], batch["state"])
+        obs, enc = self.observation_tokens(batch["images"], batch["tokens"], batch["state"],
+                                           batch.get("grasp_pose"),
+                                           (batch["cam_K"], batch["cam_pose"]))
         x_tau, v_target = losses.flow_interpolate(z0, batch["actions"], tau)
         v = self.velocity(x_tau, tau, obs, deterministic)
         action = losses.flow_loss(v, v_target, batch["action_mask"])
@@ -245,13 +362,35 @@ class PosAPolicy(nn.Module):
         else:
             v_end, end_ok = jnp.zeros_like(v_obj), jnp.zeros_like(obj_ok)
             f_e = jnp.zeros_like(f_x[0])
+        kp_loss = self.keypoint_loss(logits, batch, q) if lo.get("keypoint_weight", 0.0) > 0 \
+            else jnp.zeros(())
         z = losses.contrastive_embeddings(f_x, f_e, v_end, end_ok, v_obj, obj_ok)
         # Rows with neither visual cue carry only f_x; they are left out of the pairs.
         contrastive = losses.contrastive_loss(z, instruction_groups(batch["tokens"]),
                                               self.log_tau, valid=obj_ok | end_ok)
-        return dict(action=action, focal=focal, contrastive=contrastive,
+        return dict(action=action, focal=focal, contrastive=contrastive, keypoint=kp_loss,
                     tau=jnp.exp(self.log_tau), obj_positive=obj_ok.mean(),
                     task_valid=valid[:, 0].mean())
+
+
+    def keypoint_loss(self, logits, batch, q: int):
+        """Mean |soft-argmax - projected point| (in [-1, 1] image units) of the task map against
+        the next gripper event's point and of the end map against the end effector, over the
+        cameras where the point is in view (ours, ``config.loss.keypoint_weight``): it sharpens
+        the maps exactly where the keypoint tokens read them."""
+        size = self.config.model.image_size
+        pts = [batch["task_point"]] + ([batch["ee_pos"]] if q == 2 else [])
+        ok = [batch["task_valid"]] + ([jnp.ones_like(batch["task_valid"])] if q == 2 else [])
+        kp = keypoints(logits, self.clip_grid)[..., :2]                      # [B, Q, C, 2]
+        errs, weights = [], []
+        for i, (p, valid) in enumerate(zip(pts, ok)):
+            uv, _, vis = anchors.project_points(p[:, None], batch["cam_K"], batch["cam_pose"],
+                                                (size, size))                # [B, C, 2], [B, C]
+            target = uv / size * 2.0 - 1.0
+            w = (vis & valid[:, None]).astype(jnp.float32)
+            errs.append(jnp.abs(kp[:, i] - target).sum(-1) * w)
+            weights.append(w)
+        return sum(e.sum() for e in errs) / jnp.maximum(sum(w.sum() for w in weights), 1.0)
 
 
 BATCH_KEYS = {
@@ -266,8 +405,20 @@ BATCH_KEYS = {
     "task_valid": ("bool", ()),
     "cam_K": ("float32", ("C", 3, 3)),
     "cam_pose": ("float32", ("C", 4, 4)),
+    "grasp_pose": ("float32", (5,)),   # only with config.model.oracle (privileged)
 }
 OBS_KEYS = ("images", "tokens", "state")
+
+
+def required_keys(config, keys) -> tuple[str, ...]:
+    """``keys`` less the oracle's privileged input unless ``config.model.oracle``, plus the
+    cameras when ``config.model.keypoints_3d`` lifts the keypoints."""
+    m = config.model
+    extra = (("grasp_pose",) if m.get("oracle", False) else ()) + (
+        ("cam_K", "cam_pose") if m.get("keypoints", False) and m.get("keypoints_3d", False)
+        else ())
+    keys = tuple(k for k in keys if k != "grasp_pose" or m.get("oracle", False))
+    return keys + tuple(k for k in extra if k not in keys)
 
 
 def instruction_groups(tokens: jnp.ndarray) -> jnp.ndarray:
@@ -279,7 +430,7 @@ def instruction_groups(tokens: jnp.ndarray) -> jnp.ndarray:
 def _symbols(config) -> dict[str, int]:
     m = config.model
     return dict(C=m.num_cameras, H=m.image_size, W=m.image_size, S=m.state_dim, T=m.chunk,
-                A=m.action_dim, L=m.text.context_length)
+                A=actions_lib.chunk_width(m), L=m.text.context_length)
 
 
 def validate_inputs(config, arrays: dict, keys) -> None:
@@ -320,7 +471,13 @@ def init_params(model: PosAPolicy, rng: jax.Array, batch_size: int = 1):
     state = jnp.zeros((batch_size, sym["S"]), jnp.float32)
     x = jnp.zeros((batch_size, sym["T"], sym["A"]), jnp.float32)
     tau = jnp.zeros((batch_size,), jnp.float32)
-    return model.init(rng, images, tokens, state, x, tau)["params"]
+    grasp = jnp.zeros((batch_size, 5), jnp.float32) if model.config.model.get("oracle", False) \
+        else None
+    cams = (jnp.broadcast_to(jnp.eye(3) * jnp.array([sym["H"], sym["H"], 1.0]),
+                             (batch_size, sym["C"], 3, 3)),
+            jnp.broadcast_to(jnp.eye(4), (batch_size, sym["C"], 4, 4)))
+    return model.init(rng, images, tokens, state, x, tau, grasp_pose=grasp,
+                      cams=cams)["params"]
 
 
 def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
@@ -331,7 +488,7 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
     (``config.loss.use_anchor_loss``, ``use_contrastive``) remove terms from the graph.
     Returns (loss, metrics)."""
     lo = model.config.loss
-    validate_inputs(model.config, batch, tuple(BATCH_KEYS))
+    validate_inputs(model.config, batch, required_keys(model.config, tuple(BATCH_KEYS)))
     rng_noise, rng_tau, rng_drop = jax.random.split(rng, 3)
     actions = batch["actions"]
     z0 = jax.random.normal(rng_noise, actions.shape, jnp.float32)
@@ -342,6 +499,7 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
     contrastive = terms["contrastive"] if lo.use_contrastive else jnp.zeros(())
     anchor = losses.anchor_loss(terms["focal"], contrastive, lo.alpha) if lo.use_anchor_loss \
         else jnp.zeros(())
+    anchor = anchor + lo.get("keypoint_weight", 0.0) * terms["keypoint"]
     loss = losses.total_loss(action_weight * terms["action"], anchor, lo.lam)
     metrics = dict(terms, anchor=anchor, loss=loss)
     return loss, metrics
@@ -358,14 +516,18 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     ``known`` [B,T,A] (normalised) with ``weights`` broadcastable to it: inpainting, the
     weight-1 entries pinned to ``known`` (``euler_sample``).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
-    validate_inputs(model.config, obs, OBS_KEYS)
+    validate_inputs(model.config, obs, required_keys(model.config, OBS_KEYS))
     m = model.config.model
     steps = num_steps or model.config.loss.flow_steps
     variables = {"params": params}
+    cams = (obs["cam_K"], obs["cam_pose"]) if "cam_K" in obs else None
     obs_tokens, enc = model.apply(variables, obs["images"], obs["tokens"], obs["state"],
+                                  obs.get("grasp_pose"), cams,
                                   method=PosAPolicy.observation_tokens)
-    z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, m.action_dim), jnp.float32)
+    z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, actions_lib.chunk_width(m)),
+                           jnp.float32)
 
+    cache_memory = cache_memory and not m.flow.get("adaln", False)  # adaLN reads obs tokens
     memory = model.apply(variables, obs_tokens, method=PosAPolicy.flow_memory) \
         if cache_memory else None
 
