@@ -1,52 +1,71 @@
-"""The embedded CPU default: the whole chain in minutes on 2 cores.
+"""The embedded CPU default: the whole chain in under 10 minutes on 2 cores, a policy that grasps.
 
     python -m posa_jax.quickstart --config configs/quickstart.py --workdir runs/quickstart
 
-50 demos (bread and carrot, one per grid cell) at 32 px, the tiny policy trained for 300
-steps, a short closed-loop evaluation beside the scripted expert. Same code path as
-configs/sim_grasp.py; only the sizes differ.
+100 demos (bread and carrot, two per grid cell) at 48 px, the tiny encoders with an 8x8 anchor
+grid, 8 epochs, a closed-loop evaluation on held-out seeds. The recipe (docs/grasp.md says
+which parts are the paper's and which are ours): keypoint tokens read off the anchor maps and
+lifted to the table with the camera geometry, a keypoint loss that sharpens the maps, a
+position code on the refined tokens, adaLN-Zero conditioning of the flow, end-effector actions
+normalised per chunk step and executed through IK, EMA weights, a full shuffle, a schedule in
+epochs. configs/cpu_grasp.py is the same recipe on twice the demos for twice the epochs.
 """
 
 import ml_collections
 
-from posa_jax.config import base_config
+from posa_jax.config import base_config, vit_config
 from posa_jax.evaluate import eval_defaults
 from posa_jax.sim.defaults import sim_config
 
 
 def get_config():
-    c = base_config()                # the tiny policy: 32 px, 1-layer encoders, 2 flow blocks
+    c = base_config()                # the tiny policy: 1-layer encoders, 2 flow blocks
+    size = 48
     c.sim = sim_config()
-    c.sim.image_size = 32
+    c.sim.image_size = size
     g = c.generate = ml_collections.ConfigDict()
     g.objects = ("bread", "carrot")
-    g.demos_per_cell = 1
+    g.demos_per_cell = 2
     g.first_seed = 0
     g.num_episodes = 0
-    g.batch_size = 25
+    g.batch_size = 50
     g.data_dir = c.data.get_ref("dir")
     g.name = c.data.get_ref("name")
     g.overwrite = False
     c.data.dir = "runs/quickstart/data"
-    c.data.block_episodes = 8
-    c.model.relative_actions = True  # chunks relative to the observed state (posa_jax.actions)
+    c.data.block_episodes = 0        # a full shuffle (the whole split stays decoded)
 
-    c.train.batch_size = 16
-    c.train.num_steps = 300
-    c.train.log_every = 25
-    c.train.checkpoint_every = 100
-    c.train.val_every = 100
+    m = c.model
+    m.image_size = size
+    # CLIP patch 6 -> an 8x8 anchor grid; DINOv2 patch 12 -> 4x4 refined tokens per camera
+    m.clip_vision = vit_config("clip", size, 6, width=32, depth=1, num_heads=2, mlp_dim=64,
+                               embed_dim=32)
+    m.dino = vit_config("dinov2", size, 12, width=32, depth=1, num_heads=2, mlp_dim=64)
+    m.action_mode = "ee"             # TCP position + yaw + gripper, per-step stats, via IK
+    m.keypoints = True               # soft-argmax tokens of the anchor maps ...
+    m.keypoints_3d = True            # ... with their rays' points on the table
+    m.position_code = True
+    m.flow.width = 64
+    m.flow.adaln = True              # tau and the non-visual tokens modulate every block
+    c.loss.keypoint_weight = 1.0     # the maps' soft-argmax pulled onto the projected points
+
+    c.train.batch_size = 32
+    c.train.num_epochs = 8.0         # sets num_steps and the cosine horizon
+    c.train.ema_decay = 0.999
+    c.train.log_every = 50
+    c.train.checkpoint_every = 500
+    c.train.val_every = 500
     c.train.val_batches = 2
     c.optim.lr = 1e-3
-    c.optim.warmup_steps = 30
-    c.optim.total_steps = 300
-    c.optim.anchor_warmup_steps = 30
+    c.optim.warmup_steps = 100
+    c.optim.anchor_warmup_steps = 200
 
     c.eval = eval_defaults()
-    c.eval.conditions = "basic,unseen_lighting"
-    c.eval.trials = 4
+    c.eval.conditions = "basic"
+    c.eval.trials = 12               # per object: 24 episodes on held-out seeds
     c.eval.objects = c.generate.objects  # judge on the objects it was trained on
-    c.eval.max_batch = 8
+    c.eval.max_batch = 24
     c.eval.videos = 1
     c.eval.output = ""
+    c.eval.expert = False            # True: the scripted expert beside it (a harness check)
     return c

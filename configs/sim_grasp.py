@@ -45,6 +45,16 @@ def get_config():
     m.flow.width = 256
     m.flow.depth = 8
     m.flow.num_heads = 4
+    # the recipe that grasps on the CPU (configs/quickstart.py, docs/grasp.md)
+    m.action_mode = "ee"
+    m.keypoints = True
+    m.keypoints_3d = True
+    m.position_code = True
+    m.flow.adaln = True
+    c.loss.keypoint_weight = 1.0
+    c.train.ema_decay = 0.999
+    c.data.block_episodes = 64
+    c.data.decode_threads = 4
 
     c.train.batch_size = 64
     c.train.num_steps = 20_000

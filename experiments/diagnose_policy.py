@@ -77,13 +77,31 @@ def frame_obs(ep, t: int, state_of=None) -> dict:
     """The policy's observation (batch of 1) at step t of a decoded episode: head and wrist
     images [1, 2, H, W, 3] and the state [1, S] (of episode ``state_of`` when given)."""
     return dict(images=jnp.asarray(np.stack([ep["head_image"][t], ep["wrist_image"][t]])[None]),
-                state=jnp.asarray((ep if state_of is None else state_of)["state"][t][None]))
+                state=jnp.asarray((ep if state_of is None else state_of)["state"][t][None]),
+                cam_K=jnp.asarray(ep["cam_K"][t][None]),
+                cam_pose=jnp.asarray(ep["cam_pose"][t][None]))
 
 
 def joint_motion(chunk, ep, t: int) -> np.ndarray:
     """Joint targets [30, 7] of an absolute chunk [30, 17], relative to episode ep's state at t."""
     return actions_lib.to_relative(np.asarray(chunk, np.float32),
                                    np.asarray(ep["state"][t], np.float32))[:, JOINTS]
+
+
+def ee_motion(command, ep, t: int) -> np.ndarray:
+    """TCP position commands [30, 3] of an ee chunk [30, 5] (``actions.Codec`` ee mode),
+    relative to episode ep's TCP at t (metres)."""
+    return actions_lib.ee_to_relative(np.asarray(command, np.float32),
+                                      np.asarray(ep["state"][t], np.float32))[:, :3]
+
+
+def motion_of(pol):
+    """(motion, command_of) for ``start_chunk`` in the policy's action mode: joint targets
+    (rad) or TCP position commands (m), and how a demo's actions become the policy's
+    commands."""
+    if pol.codec.mode == "ee":
+        return ee_motion, actions_lib.ee_command
+    return joint_motion, lambda a: a
 
 
 def demo_frame_draws(fn, tok, episodes, samples: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -164,7 +182,8 @@ def image_dependence(fn, tok, episodes) -> dict:
                 demo_motion_difference_rad=scale, ratio=change / max(scale, 1e-9))
 
 
-def start_chunk(fn, tok, episodes, resampled=None) -> dict:
+def start_chunk(fn, tok, episodes, resampled=None, motion=joint_motion,
+                command_of=lambda a: a) -> dict:
     """Does the first chunk of an episode know where the object is? At t = 0 every episode starts
     near the same home pose, so only the cameras tell the episodes apart. The policy's chunk
     (one noise draw) against the demo's, relative to the state (mean |error| of the joint
@@ -176,15 +195,18 @@ def start_chunk(fn, tok, episodes, resampled=None) -> dict:
     scene cannot match the demo exactly. ``resampled`` [D, E, 30, 7]: the expert's own first
     chunks in the same scenes with other expert keys (``expert_first_chunks``) give that floor:
     ``expert_resampled_error_rad``, and ``scene_use`` = (other episode - policy) / (other
-    episode - expert resampled): 1 reads the scene as well as the expert, 0 is blind."""
+    episode - expert resampled): 1 reads the scene as well as the expert, 0 is blind.
+    ``motion`` / ``command_of`` (``motion_of``): in ee mode the errors are of the TCP position
+    commands (m) instead of the joint targets (the names keep ``_rad``)."""
     if len(episodes) < 2:
         return dict(episodes=len(episodes))
-    rel = np.stack([joint_motion(ep["action"][:30], ep, 0) for ep in episodes])  # [E, 30, 7]
+    rel = np.stack([motion(command_of(np.asarray(ep["action"][:30])), ep, 0)
+                    for ep in episodes])                                   # [E, 30, D]
     pol = []
     for ep in episodes:
         tokens = jnp.asarray(tok([ep["language_instruction"]]))
         chunk = np.asarray(fn(frame_obs(ep, 0), tokens, jax.random.PRNGKey(0))[0])[0]
-        pol.append(joint_motion(chunk, ep, 0))
+        pol.append(motion(chunk, ep, 0))
     pol = np.stack(pol)
     n = len(rel)
     loo = (rel.sum(0, keepdims=True) - rel) / (n - 1)
@@ -205,7 +227,8 @@ def start_chunk(fn, tok, episodes, resampled=None) -> dict:
     return out
 
 
-def expert_first_chunks(env, episodes, draws: int, steps: int = 30) -> np.ndarray:
+def expert_first_chunks(env, episodes, draws: int, steps: int = 30, motion=joint_motion,
+                        command_of=lambda a: a) -> np.ndarray:
     """The scripted expert's first ``steps`` joint targets in each demo's own scene and start
     state (``demo_trials``), relative to that state, with ``draws`` expert keys other than the
     demo's: [draws, E, steps, 7]. Their spread around the demo's is what the expert's own
@@ -217,7 +240,7 @@ def expert_first_chunks(env, episodes, draws: int, steps: int = 30) -> np.ndarra
     for d in range(draws):
         k_exp = jax.vmap(lambda k: jax.random.fold_in(k, 1000 + d))(k_env)
         acts = np.asarray(rollout(k_env, k_exp, scenes)[1]["action"])      # [steps, E, 17]
-        out.append([joint_motion(acts[:, e], ep, 0) for e, ep in enumerate(episodes)])
+        out.append([motion(command_of(acts[:, e]), ep, 0) for e, ep in enumerate(episodes)])
     return np.asarray(out, np.float32)
 
 
@@ -332,7 +355,10 @@ def gripper_timing(fn, tok, episodes, offsets=(-12, -6, -3, 0, 3, 8, 16),
 
 def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int) -> dict:
     """The checks on demo frames (module docstring), printed as they finish."""
-    out, frames = {}, demo_frame_draws(fn, tok, eps, samples)
+    out = {}
+    motion, command_of = motion_of(pol)
+    joint = pol.codec.mode == "joint"  # the joint-target checks read a 17-D chunk
+    frames = demo_frame_draws(fn, tok, eps, samples) if joint else []
     for name, run in (
             ("offline", lambda: offline(frames)),
             ("task_space", lambda: task_space(frames, tcp_position_fn(env.cfg.num_slots))),
@@ -340,11 +366,15 @@ def offline_checks(env, fn, pol, cfg, tok, eps, samples: int, expert_draws: int)
             ("image_dependence", lambda: image_dependence(fn, tok, eps)),
             ("gripper_timing", lambda: gripper_timing(
                 fn, tok, eps, tcp_height=tcp_height_fn(env.cfg.num_slots)))):
+        if not joint and name in ("offline", "task_space", "image_dependence",
+                                  "gripper_timing"):
+            continue
         out[name] = run()
         print(json.dumps(out[name]), flush=True)
-    resampled = expert_first_chunks(env, eps, expert_draws) if expert_draws > 0 and \
+    resampled = expert_first_chunks(env, eps, expert_draws, motion=motion,
+                                    command_of=command_of) if expert_draws > 0 and \
         len(eps) > 1 else None
-    out["start_chunk"] = start_chunk(fn, tok, eps, resampled)
+    out["start_chunk"] = start_chunk(fn, tok, eps, resampled, motion, command_of)
     print(json.dumps(out["start_chunk"]), flush=True)
     return out
 

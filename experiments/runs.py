@@ -43,7 +43,8 @@ class OutOfTime(RuntimeError):
 # ----------------------------------------------------------------------------- configs
 def quick_overrides() -> dict:
     """CPU-sized changes on top of configs/quickstart.py: a handful of steps and trials."""
-    return {"train.num_steps": 30, "train.checkpoint_every": 30, "train.val_every": 30,
+    return {"train.num_epochs": 0.0, "train.num_steps": 30, "train.checkpoint_every": 30,
+            "train.val_every": 30,
             "train.val_batches": 1, "train.log_every": 10, "optim.warmup_steps": 5,
             "optim.total_steps": 30, "optim.anchor_warmup_steps": 5, "eval.trials": 2,
             "eval.max_batch": 4, "eval.videos": 0, "sim.episode_length": 80}

@@ -46,7 +46,9 @@ def eval_defaults() -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(dict(
         conditions=",".join(scene_lib.CONDITIONS), trials=100, replan_every=10, videos=2,
         output="", max_batch=1024, objects=(),  # objects: targets; () = the condition's
-        prefix_steps=-1, prefix_schedule="exp"))  # previous chunk inpainted (LearnedPolicy)
+        prefix_steps=-1, prefix_schedule="exp",  # previous chunk inpainted (LearnedPolicy)
+        blank_images=False,  # the image-blanked check: learned policies see flat grey images
+        expert=True))  # the quickstart judges the scripted expert beside its policy
 
 
 def parse_conditions(text: str) -> list[str]:
@@ -276,12 +278,13 @@ def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) ->
     st = jax.vmap(env.reset)(_take(env_keys, np.arange(1)), _take(scenes, np.arange(1)))
     obs = policies.observe_batch(env, st)
     tokens = jnp.asarray(tokenizer([objects.instruction(names[0])]))
-    fn = jax.jit(lambda p, o, t, r: policy.chunk(p, o, t, r)[0])
-    jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(0)))
+    grasp = policy.init(params, jax.random.PRNGKey(0), st, tokens)["grasp"]
+    fn = jax.jit(lambda p, o, t, r, g: policy.chunk(p, o, t, r, grasp=g)[0])
+    jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(0), grasp))
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(i)))
+        jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(i), grasp))
         times.append(1e3 * (time.perf_counter() - t0))
     return float(np.median(times))
 
@@ -310,6 +313,13 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
     prefix = prefix_of(config)
     resolved = [resolve_policy(c, env, int(ev.replan_every), prefix)  # no compile
                 for c in checkpoints]
+    if ev.get("blank_images", False):  # the diagnostic: a policy must fail without its cameras
+        for label, pol, *_ in resolved:
+            if isinstance(pol, policies.LearnedPolicy):
+                pol.blank_images = True
+        resolved = [(label + ("_blank" if isinstance(pol, policies.LearnedPolicy) else ""),
+                     pol, params, tok, arch + "blank")
+                    for label, pol, params, tok, arch in resolved]
     evaluator = Evaluator(env, int(config.sim.episode_length), int(ev.max_batch))
     os.makedirs(output, exist_ok=True)
     results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
@@ -338,7 +348,8 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
         if videos and isinstance(pol, policies.LearnedPolicy):
             from posa_jax import viz
             rec = evaluator.rollout_for(arch, pol, record_obs=True)
-            scenes, env_keys, names, _ = make_trials(env, conditions[0], 1)
+            scenes, env_keys, names, _ = make_trials(env, conditions[0], 1,
+                                                     tuple(ev.objects) or None)
             idx = np.arange(min(videos, len(names)))
             tokens = jnp.asarray(tok([objects.instruction(names[i]) for i in idx]))
             traj = jax.device_get(rec(params, _take(env_keys, idx), _take(scenes, idx), tokens,
