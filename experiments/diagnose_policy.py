@@ -76,10 +76,12 @@ def chunk_fn(pol, params):
 def frame_obs(ep, t: int, state_of=None) -> dict:
     """The policy's observation (batch of 1) at step t of a decoded episode: head and wrist
     images [1, 2, H, W, 3] and the state [1, S] (of episode ``state_of`` when given)."""
-    return dict(images=jnp.asarray(np.stack([ep["head_image"][t], ep["wrist_image"][t]])[None]),
-                state=jnp.asarray((ep if state_of is None else state_of)["state"][t][None]),
-                cam_K=jnp.asarray(ep["cam_K"][t][None]),
-                cam_pose=jnp.asarray(ep["cam_pose"][t][None]))
+    obs = dict(images=jnp.asarray(np.stack([ep["head_image"][t], ep["wrist_image"][t]])[None]),
+               state=jnp.asarray((ep if state_of is None else state_of)["state"][t][None]))
+    if "cam_K" in ep:  # the cameras, for policies that lift their keypoints with them
+        obs.update(cam_K=jnp.asarray(ep["cam_K"][t][None]),
+                   cam_pose=jnp.asarray(ep["cam_pose"][t][None]))
+    return obs
 
 
 def joint_motion(chunk, ep, t: int) -> np.ndarray:
