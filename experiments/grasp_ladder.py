@@ -91,6 +91,8 @@ def main(argv=None):
     ap.add_argument("--skip-oracle", action="store_true")
     ap.add_argument("--variant", action="append", default=[],
                     help="NAME=FLAGS: another variant to train and judge (rung 2)")
+    ap.add_argument("--flags", default="",
+                    help="extra --config.* flags for every training (e.g. a shorter schedule)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     from posa_jax.config import load_config_file
@@ -104,11 +106,11 @@ def main(argv=None):
                                scene_use=0.5), rungs={})
     t0 = time.time()
     data_dir = str(cfg.data.dir)
-    if cfg.data.name not in rlds.available_datasets(data_dir):
+    if not any(d.split("/")[0] == cfg.data.name for d in rlds.available_datasets(data_dir)):
         out["rungs"]["data"] = dict(seconds=sh(
             [sys.executable, "-m", "posa_jax.data.generate", "--config", a.config],
             os.path.join(logs, "generate.log")))
-    seed = [f"--config.seed={a.seed}"]
+    seed = [f"--config.seed={a.seed}"] + a.flags.split()
     path = a.out or os.path.join(ROOT, a.runs, "ladder.json")
 
     def save():

@@ -21,7 +21,7 @@ def run(config, workdir: str) -> dict:
     out = dict(workdir=os.path.abspath(workdir))
     data_dir, name = str(config.data.dir), str(config.data.name)
     t0 = time.time()
-    if name in rlds.available_datasets(data_dir):
+    if any(d.split("/")[0] == name for d in rlds.available_datasets(data_dir)):  # name/version
         out["dataset"] = rlds.dataset_path(data_dir, name)
         print(f"[quickstart] reusing dataset {out['dataset']}")
     else:
