@@ -168,7 +168,6 @@ class Codec:
         if mode not in ACTION_MODES:
             raise ValueError(f"unknown action mode {mode!r}; valid: {', '.join(ACTION_MODES)}")
         self.mode, self.stats, self.chunk = mode, stats, int(chunk)
-        self._s = stats_lib
         if mode == "ee":
             self.key = EE_STATS
             entry = stats.get(EE_STATS)
@@ -191,6 +190,9 @@ class Codec:
                 stats_lib.require_relative(stats, where)
             self.key = ("relative_action_steps" if chunk_steps else "relative_action") \
                 if relative else "action"
+        # once, not per window: the loader encodes every training window with them
+        self._mean, self._scale = stats_lib._mean_scale(
+            stats[self.key], stats.get("std_floor", stats_lib.STD_FLOOR))
 
     @classmethod
     def for_model(cls, model_cfg, stats, where: str = "the dataset") -> "Codec":
@@ -207,14 +209,9 @@ class Codec:
         return ee_command(action) if self.mode == "ee" else action
 
     def _norm(self, x, inverse: bool):
-        t = x.shape[-2]
+        mean, scale = self._mean, self._scale
         if self.chunk_steps:
-            mean, scale = self._s._mean_scale(self.stats[self.key],
-                                              self.stats.get("std_floor", self._s.STD_FLOOR))
-            mean, scale = mean[:t], scale[:t]
-        else:
-            mean, scale = self._s._mean_scale(self.stats[self.key],
-                                              self.stats.get("std_floor", self._s.STD_FLOOR))
+            mean, scale = mean[:x.shape[-2]], scale[:x.shape[-2]]
         if tuple(x.shape[-mean.ndim:]) != mean.shape:
             raise ValueError(f"{self.key} has shape {mean.shape}, the chunk {tuple(x.shape)}; "
                              "the statistics come from a different dataset or action mode")
