@@ -123,6 +123,14 @@ def resize_maps(m: jnp.ndarray, src: tuple[int, int], dst: tuple[int, int]) -> j
     return out.reshape(b, c, dst[0] * dst[1])
 
 
+def patch_centres(grid: tuple[int, int]) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(x, y) [gh*gw] of a row-major patch grid's centres in [-1, 1] (x along columns)."""
+    gh, gw = grid
+    ys, xs = jnp.meshgrid((jnp.arange(gh) + 0.5) / gh * 2 - 1, (jnp.arange(gw) + 0.5) / gw * 2 - 1,
+                          indexing="ij")
+    return xs.reshape(-1), ys.reshape(-1)
+
+
 def position_code(grid: tuple[int, int], dim: int) -> jnp.ndarray:
     """Fixed 2-D sin-cos code [gh*gw, dim] of a row-major patch grid, unit amplitude: the first
     half of the channels encode the column, the second the row, each as sin/cos pairs of
@@ -130,10 +138,9 @@ def position_code(grid: tuple[int, int], dim: int) -> jnp.ndarray:
     gh, gw = grid
     quarter = max(dim // 4, 1)
     freqs = jnp.pi * jnp.exp(jnp.linspace(0.0, jnp.log(max(max(gh, gw) / 2.0, 1.0)), quarter))
-    ys, xs = jnp.meshgrid((jnp.arange(gh) + 0.5) / gh * 2 - 1, (jnp.arange(gw) + 0.5) / gw * 2 - 1,
-                          indexing="ij")
-    ax = xs.reshape(-1, 1) * freqs[None]
-    ay = ys.reshape(-1, 1) * freqs[None]
+    xs, ys = patch_centres(grid)
+    ax = xs[:, None] * freqs[None]
+    ay = ys[:, None] * freqs[None]
     code = jnp.concatenate([jnp.sin(ax), jnp.cos(ax), jnp.sin(ay), jnp.cos(ay)], -1)
     return jnp.pad(code, ((0, 0), (0, dim - code.shape[-1])))
 
@@ -142,12 +149,10 @@ def keypoints(logits: jnp.ndarray, grid: tuple[int, int]) -> jnp.ndarray:
     """Anchor logits [B, Q, C, N] over a row-major grid -> keypoints [B, Q, C, 3]: the spatial
     soft-argmax (u, v) in [-1, 1] (patch centres; u along columns, v along rows) of
     softmax_N(logits), and the map's peak sigmoid(max logit) (how sure the head is)."""
-    gh, gw = grid
-    ys, xs = jnp.meshgrid((jnp.arange(gh) + 0.5) / gh * 2 - 1, (jnp.arange(gw) + 0.5) / gw * 2 - 1,
-                          indexing="ij")
+    xs, ys = patch_centres(grid)
     p = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-    u = jnp.sum(p * xs.reshape(-1), -1)
-    v = jnp.sum(p * ys.reshape(-1), -1)
+    u = jnp.sum(p * xs, -1)
+    v = jnp.sum(p * ys, -1)
     peak = jax.nn.sigmoid(logits.astype(jnp.float32).max(-1))
     return jnp.stack([u, v, peak], -1)
 
