@@ -5,16 +5,16 @@
 100 demos (bread and carrot, two per grid cell) at 48 px, the tiny encoders with an 8x8 anchor
 grid, 8 epochs, a closed-loop evaluation on held-out seeds. The recipe (docs/grasp.md says
 which parts are the paper's and which are ours): keypoint tokens read off the anchor maps and
-lifted to the table with the camera geometry, a keypoint loss that sharpens the maps, a
-position code on the refined tokens, adaLN-Zero conditioning of the flow, end-effector actions
+lifted to the table with the camera geometry, a keypoint loss that sharpens the maps, a grasp
+head that reads the target's grasp point and yaw off the features under the task map, random
+shifts of the images with the intrinsics moved along, a position code on the refined tokens, adaLN-Zero conditioning of the flow, end-effector actions
 normalised per chunk step and executed through IK, EMA weights, a full shuffle, a schedule in
 epochs. configs/cpu_grasp.py is the same recipe on twice the demos for twice the epochs.
 """
 
 import ml_collections
 
-from posa_jax.config import base_config, vit_config
-from posa_jax.evaluate import eval_defaults
+from posa_jax.config import base_config, eval_defaults, vit_config
 from posa_jax.sim.defaults import sim_config
 
 
@@ -32,6 +32,7 @@ def get_config():
     g.data_dir = c.data.get_ref("dir")
     g.name = c.data.get_ref("name")
     g.overwrite = False
+    g.yaw_noise = 0.0                # > 0: DART-style executed-yaw perturbations (sim.expert)
     c.data.dir = "runs/quickstart/data"
     c.data.block_episodes = 0        # a full shuffle (the whole split stays decoded)
 
@@ -48,6 +49,9 @@ def get_config():
     m.flow.width = 64
     m.flow.adaln = True              # tau and the non-visual tokens modulate every block
     c.loss.keypoint_weight = 1.0     # the maps' soft-argmax pulled onto the projected points
+    m.grasp_head = True              # the target's grasp point and yaw still to turn, read off
+    #                                  the features under the task map, as a token for the flow
+    c.train.shift_pixels = 3         # random shifts of both cameras, the intrinsics moved along
 
     c.train.batch_size = 32
     c.train.num_epochs = 8.0         # sets num_steps and the cosine horizon

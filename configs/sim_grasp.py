@@ -8,8 +8,7 @@ flow transformer (8 layers, 4 heads, width 256), 1200 demos (6 objects x 25 cell
 
 import ml_collections
 
-from posa_jax.config import base_config, text_config, vit_config
-from posa_jax.evaluate import eval_defaults
+from posa_jax.config import base_config, eval_defaults, text_config, vit_config
 from posa_jax.sim import objects
 from posa_jax.sim.defaults import sim_config
 

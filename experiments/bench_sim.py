@@ -5,7 +5,7 @@
 
 Physics: a jitted lax.scan of ``env.step`` (vmapped over envs, 10 physics substeps per control
 step, per-env object shapes) under a moving joint command; steps/s counts physics substeps
-times envs (target DESIGN.md sec 6: >= 250k at 4096 envs on an H100). A bare ``mjx.step`` scan
+times envs (target docs/design.md sec 6: >= 250k at 4096 envs on an H100). A bare ``mjx.step`` scan
 on the same model (no env wrapper) is measured beside it. Demos: the full generation rollout
 (expert + physics + two 96 px camera renders per step), successful demos per minute.
 Writes experiments/results/bench_sim.json (device, versions, git commit, numbers).

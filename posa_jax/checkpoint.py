@@ -2,6 +2,8 @@
 
 Layout of a workdir::
 
+    .lock                    held (flock) by the training that owns the workdir; it names
+                             that process (pid, host, start time)
     config.json              the resolved run config (written once; a resume must match it)
     norm_stats.json          the dataset's normalisation statistics (copied at start; a resume
                              must match them)
@@ -16,9 +18,12 @@ crashed half-way is never listed and never restored: the previous complete step 
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
+import socket
+import time
 from typing import Any
 
 import jax
@@ -89,27 +94,114 @@ def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, wher
                          "--workdir")
 
 
-def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> list[str]:
-    """Create the workdir; on an existing one, check its config (model keys must match) and
-    its statistics (the same as ``stats``: its checkpoints normalise with them), and return
-    the other keys that changed (loss, optim, train, data...; a resumed run goes on with the
-    new values, so the trainer prints them); write config and stats."""
-    os.makedirs(workdir, exist_ok=True)
+class CheckpointUnreadable(RuntimeError):
+    """A checkpoint step cannot be restored (and the caller asked not to fall back)."""
+
+
+class WorkdirBusy(RuntimeError):
+    """Another training holds the workdir's lock."""
+
+
+class WorkdirLock:
+    """One owner per workdir: an exclusive ``fcntl.flock`` on ``<workdir>/.lock``, taken
+    before anything else is written and held until ``release`` (or the process ends: the kernel
+    drops the lock of a dead process, so a stale lock file never blocks). The file names the
+    holder (pid, host, start time) for the message a second run gets."""
+
+    def __init__(self, workdir: str):
+        self.workdir = os.path.abspath(workdir)
+        self.path = os.path.join(self.workdir, ".lock")
+        self.fd = None
+
+    def acquire(self) -> "WorkdirLock":
+        os.makedirs(self.workdir, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 4096).decode(errors="replace").strip() or "an unknown process"
+            os.close(fd)
+            raise WorkdirBusy(f"{self.workdir} is in use by another training ({holder}); wait "
+                              "for it to end or stop it, or train in another --workdir") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, (f"pid {os.getpid()} on host {socket.gethostname()}, since "
+                      f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n").encode())
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        if self.fd is not None:
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+class WorkdirUnwritable(RuntimeError):
+    """The workdir cannot take a checkpoint (no write access, or too little free space)."""
+
+
+def check_writable(workdir: str, need_bytes: int) -> None:
+    """Before the first step: every folder a run writes (the workdir, ``checkpoints/``,
+    ``best/``, ``export``'s parent) accepts a file, and the disk has ``need_bytes`` free.
+    ``WorkdirUnwritable`` names the folder and the fix; nothing is left behind."""
+    for sub in ("", "checkpoints", "best"):
+        d = os.path.join(workdir, sub)
+        probe = os.path.join(d, f".write-probe-{os.getpid()}")
+        try:
+            os.makedirs(d, exist_ok=True)
+            with open(probe, "w") as f:
+                f.write("ok")
+            os.remove(probe)
+        except OSError as err:
+            raise WorkdirUnwritable(f"cannot write in {d} ({err.strerror}); checkpoints would be "
+                                    "lost. Fix its permissions or train in another --workdir"
+                                    ) from None
+    free = shutil.disk_usage(workdir).free
+    if free < need_bytes:
+        raise WorkdirUnwritable(f"only {free / 2**20:.0f} MiB free on the disk of {workdir}; "
+                                f"this run's checkpoints need about {need_bytes / 2**20:.0f} "
+                                "MiB. Free some space or train in another --workdir")
+
+
+def check_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> list[str]:
+    """On an existing workdir, check its config (model keys must match) and its statistics
+    (the same as ``stats``: its checkpoints normalise with them), and return the other keys
+    that changed (loss, optim, train, data...; a resumed run goes on with the new values, so
+    the trainer prints them). Writes nothing."""
     cfg_path = os.path.join(workdir, "config.json")
     stats_path = os.path.join(workdir, "norm_stats.json")
-    now, changed = config_to_dict(config), []
+    changed = []
     if os.path.exists(cfg_path):
         saved = read_json(cfg_path)
         check_same_architecture(saved, config, workdir)
         rest = lambda d: {k: v for k, v in d.items() if k not in ARCH_SECTIONS}  # noqa: E731
-        changed = config_diffs(rest(saved), rest(now))
+        changed = config_diffs(rest(saved), rest(config_to_dict(config)))
     if os.path.exists(stats_path) and read_json(stats_path) != json.loads(json.dumps(stats)):
         raise ValueError(
             f"the dataset's statistics differ from {stats_path}, those of the data this workdir "
             "was trained on (its checkpoints normalise states and actions with them); resume "
             "on that dataset (config.data.dir / data.name), or use a new --workdir")
-    write_json(cfg_path, now)
-    write_json(stats_path, stats)
+    return changed
+
+
+def write_run_files(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> None:
+    """config.json and norm_stats.json of the run (after its restore has succeeded)."""
+    os.makedirs(workdir, exist_ok=True)
+    write_json(os.path.join(workdir, "config.json"), config_to_dict(config))
+    write_json(os.path.join(workdir, "norm_stats.json"), stats)
+
+
+def prepare_workdir(workdir: str, config: ml_collections.ConfigDict, stats: dict) -> list[str]:
+    """``check_workdir`` then ``write_run_files`` (for callers that restore nothing)."""
+    os.makedirs(workdir, exist_ok=True)
+    changed = check_workdir(workdir, config, stats)
+    write_run_files(workdir, config, stats)
     return changed
 
 
@@ -118,6 +210,7 @@ class RunCheckpoints:
 
     def __init__(self, workdir: str, keep: int = 3, async_save: bool = True):
         self.workdir = os.path.abspath(workdir)
+        self.unreadable_steps: set[int] = set()
         opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                             enable_async_checkpointing=async_save)
         self.manager = ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"),
@@ -138,6 +231,44 @@ class RunCheckpoints:
     def save_best(self, step: int, params, val_loss: float) -> None:
         self.best.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(params)),
                        metrics={"val_loss": float(val_loss)})
+
+    def restore_latest(self, like_state, strict: bool = False, log=print):
+        """The newest readable checkpoint: (step, state, data position, meta), or None when
+        there is none. An unreadable step gets one line (which step, why, how to move it
+        aside) and the next older one is tried; with ``strict`` the first unreadable step
+        raises ``CheckpointUnreadable`` instead. Unreadable steps are left on disk as they
+        are (``unreadable_steps`` lists them: saves skip them). Leftover temporary folders of
+        interrupted saves are reported and removed."""
+        self.clean_tmp(log)
+        self.unreadable_steps = set()
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                return (step, *self.restore(step, like_state))
+            except Exception as err:  # orbax/tensorstore raise many kinds
+                where = os.path.join(self.workdir, "checkpoints", str(step))
+                why = str(err).strip().splitlines()[0][:200] if str(err).strip() else \
+                    type(err).__name__
+                move = f"mv {where} {where}.unreadable"
+                if strict:
+                    raise CheckpointUnreadable(
+                        f"checkpoint step {step} in {where} is unreadable ({why}); move it "
+                        f"aside to resume from the one before: {move}") from None
+                log(f"[train] checkpoint step {step} is unreadable ({type(err).__name__}: "
+                    f"{why}); trying the one before (it stays in {where}; to drop it: {move})")
+                self.unreadable_steps.add(step)
+        return None
+
+    def clean_tmp(self, log=print) -> None:
+        """Remove the temporary folders that interrupted saves left behind."""
+        for root in (os.path.join(self.workdir, "checkpoints"), os.path.join(self.workdir,
+                                                                             "best")):
+            if not os.path.isdir(root):
+                continue
+            for name in sorted(os.listdir(root)):
+                if ".orbax-checkpoint-tmp" in name:
+                    log(f"[train] removing {os.path.join(root, name)}, left by an interrupted "
+                        "save")
+                    shutil.rmtree(os.path.join(root, name), ignore_errors=True)
 
     def restore(self, step: int, like_state):
         """Restore the state at ``step`` onto the shardings and dtypes of ``like_state``."""

@@ -82,6 +82,10 @@ def base_config() -> ml_collections.ConfigDict:
     m.keypoints_3d = False         # ... with their rays' world points (camera K and pose)
     m.oracle = False               # privileged: the target's grasp point as a token (diagnostic)
     m.oracle_yaw = True            # ... and its grasp yaw (False: the position alone)
+    m.grasp_head = False           # the oracle's grasp predicted from the task map's features
+    m.grasp_hidden = 128           # ... its MLP width (posa_jax.models.grasp)
+    m.grasp_noise_m = 0.0          # ... training noise on the point the flow reads (metres)
+    m.grasp_noise_rad = 0.0        # ... and on its yaw (radians)
     m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)
     m.end_query = "gripper"        # the end-effector query text f_e
     m.vision_backbone = "dino"     # "dino": DINOv2 tokens are refined; "clip": CLIP's (LIBERO)
@@ -129,6 +133,8 @@ def base_config() -> ml_collections.ConfigDict:
     # ours: |soft-argmax of the maps - the projected target point|, added to L_anchor with this
     # weight (0: off, the paper's loss)
     lo.keypoint_weight = 0.0
+    # ours: squared error of the grasp head (model.grasp_head) against the demo's grasp
+    lo.grasp_weight = 1.0
     # Ablations (paper Table 4): each switch removes one piece from the computed graph.
     lo.use_anchor_loss = True
     lo.use_contrastive = True
@@ -154,6 +160,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.block_episodes = 16     # shuffle block (episodes decoded together); 0: full shuffle
     c.data.prefetch = 2            # batches built ahead by a host thread
     c.data.decode_threads = 0      # threads decoding episodes ahead (0: in the batch thread)
+    c.data.skip_bad_episodes = False  # True: scan the splits at start, leave unreadable ones out
 
     c.train = ml_collections.ConfigDict()
     t = c.train
@@ -173,6 +180,8 @@ def base_config() -> ml_collections.ConfigDict:
     # become ceil(num_epochs * windows / batch_size) (the resolved values are saved)
     t.num_epochs = 0.0
     t.ema_decay = 0.0              # > 0: an EMA of the weights is kept and exported
+    t.shift_pixels = 0             # > 0: random-shift augmentation by up to this many pixels
+    t.strict_resume = False        # True: stop at an unreadable checkpoint (no fallback)
     return c
 
 
@@ -185,6 +194,21 @@ def _keys(cfg: ml_collections.ConfigDict, prefix: str = "") -> dict[str, object]
         else:
             out[name] = v
     return out
+
+
+# the evaluation conditions (posa_jax.sim.scene.CONDITIONS; a test keeps the two equal)
+CONDITIONS = ("basic", "unseen_background", "unseen_lighting", "distractors", "unseen_objects")
+
+
+def eval_defaults() -> ml_collections.ConfigDict:
+    """The ``eval`` section read by ``posa_jax.evaluate`` (here so that configs do not import
+    the evaluator)."""
+    return ml_collections.ConfigDict(dict(
+        conditions=",".join(CONDITIONS), trials=100, replan_every=10, videos=2,
+        output="", max_batch=1024, objects=(),  # objects: targets; () = the condition's
+        prefix_steps=-1, prefix_schedule="exp",  # previous chunk inpainted (LearnedPolicy)
+        blank_images=False,  # the image-blanked check: learned policies see flat grey images
+        expert=True))  # the quickstart judges the scripted expert beside its policy
 
 
 def validate_config(cfg: ml_collections.ConfigDict,
@@ -244,6 +268,13 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"config.train.compute_dtype={cfg.train.compute_dtype!r}; "
                          "valid: 'float32', 'bfloat16'")
+    if "sim" in cfg and int(cfg.sim.get("image_size", m.image_size)) != int(m.image_size):
+        raise ValueError(f"config.sim.image_size={cfg.sim.image_size} differs from "
+                         f"config.model.image_size={m.image_size}: the policy would be judged on "
+                         "images of another size than it sees; set both to the same value")
+    if m.get("grasp_head", False) and cfg.loss.get("grasp_weight", 1.0) <= 0:
+        raise ValueError("config.model.grasp_head=True needs config.loss.grasp_weight > 0 "
+                         "(the head learns only from that loss)")
     for name in ("clip_vision", "dino"):
         v = m[name]
         if m.image_size % v.patch_size:

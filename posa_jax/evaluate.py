@@ -31,6 +31,7 @@ import numpy as np
 
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax import compile_cache, policies
+from posa_jax.config import eval_defaults  # noqa: F401 (re-exported: the eval section)
 from posa_jax.models import policy as policy_lib
 from posa_jax.provenance import provenance
 from posa_jax.sim import objects, scene as scene_lib
@@ -40,15 +41,6 @@ from posa_jax.sim.expert import Expert, tcp_yaw, yaw_gap
 from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
 
 REVERSAL_DEADBAND = 0.002  # m per control step
-
-
-def eval_defaults() -> ml_collections.ConfigDict:
-    return ml_collections.ConfigDict(dict(
-        conditions=",".join(scene_lib.CONDITIONS), trials=100, replan_every=10, videos=2,
-        output="", max_batch=1024, objects=(),  # objects: targets; () = the condition's
-        prefix_steps=-1, prefix_schedule="exp",  # previous chunk inpainted (LearnedPolicy)
-        blank_images=False,  # the image-blanked check: learned policies see flat grey images
-        expert=True))  # the quickstart judges the scripted expert beside its policy
 
 
 def parse_conditions(text: str) -> list[str]:
@@ -198,7 +190,14 @@ def summarize(m: dict, infer_ms: float, seconds: float) -> dict:
     lo, hi = wilson(k, n)
     d = m["dist"]
     mean = lambda x: float(np.nanmean(x)) if np.isfinite(x).any() else None  # noqa: E731
+    per_object = {}
+    if "objects" in m:
+        names = np.asarray(m["objects"])
+        for name in dict.fromkeys(names.tolist()):
+            hit = np.asarray(m["success"])[names == name]
+            per_object[name] = dict(successes=int(hit.sum()), trials=int(hit.size))
     return dict(trials=n, successes=k, success_rate=k / max(n, 1), ci95=[lo, hi],
+                per_object=per_object,
                 steps_to_success=mean(m["steps_to_success"]), path_length=mean(m["path_length"]),
                 reversals=mean(m["reversals"]), diverged=int(m["failed"].sum()),
                 inference_ms_per_action=infer_ms, seconds=seconds,
@@ -343,7 +342,9 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
                 cells[cond]["inference_ms_per_action"] = ms / int(ev.replan_every)
             per_episode[(label, cond)] = m
             print(f"[eval] {label:>12s} {cond:>18s}: {100 * cells[cond]['success_rate']:5.1f}% "
-                  f"of {cells[cond]['trials']} ({secs:.1f} s)", flush=True)
+                  f"of {cells[cond]['trials']} ({secs:.1f} s; " + ", ".join(
+                      f"{o} {v['successes']}/{v['trials']}"
+                      for o, v in cells[cond]["per_object"].items()) + ")", flush=True)
         results["policies"][label] = cells
         if videos and isinstance(pol, policies.LearnedPolicy):
             from posa_jax import viz

@@ -100,6 +100,7 @@ class LearnedPolicy:
                                                  "the checkpoint's statistics")
         self.ee = self.codec.mode == "ee"
         self.oracle = bool(model.config.model.get("oracle", False))
+        self.grasp_head = bool(model.config.model.get("grasp_head", False))
         self.expert = Expert(env)  # its IK executes ee commands; its grasp pose feeds the oracle
         self.env, self.model, self.stats = env, model, stats
         self.k, self.flow_steps = int(replan_every), flow_steps
@@ -119,6 +120,8 @@ class LearnedPolicy:
             inputs.update(cam_K=obs["cam_K"], cam_pose=obs["cam_pose"])
         if self.oracle:
             inputs["grasp_pose"] = grasp
+        if self.grasp_head:  # the TCP's yaw, read by the grasp head
+            inputs["hand_yaw"] = actions_lib.yaw_of_rot6d(obs["state"][..., 11:17])
         if known is not None:
             known = self.codec.encode(known, obs["state"])
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,

@@ -82,6 +82,14 @@ def build_model_and_params(config, tokenizer):
 
 def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int):
     ds = rlds.load_dataset(config.data.dir, config.data.name, split)
+    if config.data.get("skip_bad_episodes", False):
+        from posa_jax.data.check import scan
+        bad = scan(ds)
+        for b in bad:
+            print(f"[train] skipping {b['split']} episode {b['episode']} ({b['file']}): "
+                  f"{b['error']}", file=sys.stderr)
+        if bad:
+            ds = ds.without(b["episode"] for b in bad)
     m = config.model
     rlds.check_compatible(ds, m.image_size, m.action_dim, m.num_cameras, m.state_dim)
     loader = WindowLoader(ds, tokenizer, ds.stats, per_host_batch, chunk=m.chunk,
@@ -126,29 +134,52 @@ class Scalars:
             self.wandb.finish()
 
 
+# validation metrics kept beside the loss (when the model computes them)
+VAL_METRICS = ("action", "keypoint", "grasp_point_cm", "grasp_yaw_deg")
+
+
 def make_val_loss(model):
-    """Jitted (params, batch, i) -> the batch's loss with the fixed rng key i (static)."""
+    """Jitted (params, batch, i) -> (the batch's loss, its ``VAL_METRICS``) with the fixed rng
+    key i (static)."""
     def _val(params, batch, i):
-        loss, _ = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
-        return loss
+        loss, metrics = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
+        return loss, {k: metrics[k] for k in VAL_METRICS if k in metrics}
 
     return jax.jit(_val, static_argnums=2)
 
 
-def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> float:
-    """Mean validation loss over the first ``num_batches`` batches (fixed order and rng)."""
+def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> tuple[float, dict]:
+    """Mean validation loss and metrics over the first ``num_batches`` batches (fixed order
+    and rng)."""
     loader.load_state_dict({"epoch": 0, "index": 0})
-    vals = []
+    vals, mets = [], []
     for i, batch in zip(range(num_batches), iter(loader)):
-        vals.append(float(eval_fn(state.eval_params, shard_batch(batch, sharding), i)))
-    return float(np.mean(vals)) if vals else float("nan")
+        loss, m = eval_fn(state.eval_params, shard_batch(batch, sharding), i)
+        vals.append(float(loss))
+        mets.append({k: float(v) for k, v in m.items()})
+    if not vals:
+        return float("nan"), {}
+    return float(np.mean(vals)), {k: float(np.mean([m[k] for m in mets])) for k in mets[0]}
 
 
 def train(config, workdir: str, progress: bool = True) -> dict:
-    """Runs (or resumes) training to ``config.train.num_steps``; returns a summary dict."""
+    """Runs (or resumes) training to ``config.train.num_steps``; returns a summary dict. The
+    workdir's lock (``checkpoint.WorkdirLock``) is held throughout: a second training of the
+    same workdir stops at once with ``checkpoint.WorkdirBusy`` naming the holder."""
     validate_config(config)
     if config.train.distributed:
         jax.distributed.initialize()
+    lock = ckpt_lib.WorkdirLock(workdir) if jax.process_index() == 0 else None
+    if lock is not None:
+        lock.acquire()
+    try:
+        return _train(config, workdir, progress)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _train(config, workdir: str, progress: bool) -> dict:
     mesh = data_mesh()
     n_dev = mesh.devices.size
     gbs = config.train.batch_size
@@ -165,7 +196,7 @@ def train(config, workdir: str, progress: bool = True) -> dict:
         _, val_loader = open_data(config, tokenizer, "val", False, per_host)
     except ValueError as err:  # no val split, or too few windows for one batch
         print(f"[train] no validation: {err}", file=sys.stderr)
-    changed = ckpt_lib.prepare_workdir(workdir, config, stats)
+    changed = ckpt_lib.check_workdir(workdir, config, stats)  # writes nothing yet
 
     model, params = build_model_and_params(config, tokenizer)
     tx = make_optimizer(config.optim, params)
@@ -178,15 +209,20 @@ def train(config, workdir: str, progress: bool = True) -> dict:
 
     eval_fn = make_val_loss(model)
 
+    state_bytes = sum(x.nbytes for x in jax.tree.leaves(state) if hasattr(x, "nbytes"))
+    ckpt_lib.check_writable(workdir, (config.train.keep_checkpoints + 2) * state_bytes)
     ckpts = ckpt_lib.RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
-    start = ckpts.latest_step() or 0
-    if start:
-        state, data_pos, meta = ckpts.restore(start, state)
+    restored = ckpts.restore_latest(state, strict=bool(config.train.get("strict_resume", False)),
+                                    log=lambda msg: print(msg, file=sys.stderr))
+    start = 0
+    if restored is not None:
+        start, state, data_pos, meta = restored
         loader.load_state_dict(data_pos)
         print(f"[train] resumed {workdir} at step {start}", file=sys.stderr)
         if changed:
             print("[train] settings changed since the last run of this workdir (training "
                   "goes on with the new ones):\n  " + "\n  ".join(changed), file=sys.stderr)
+    ckpt_lib.write_run_files(workdir, config, stats)  # only once the restore has succeeded
     total = config.train.num_steps
     scalars = Scalars(workdir, config)
     it = iter(loader)
@@ -204,7 +240,15 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     try:
         for step in range(start, total):
             tw = time.time()
-            batch = next(it)
+            try:
+                batch = next(it)
+            except rlds.DatasetReadError:
+                if step > (last_good or 0) and step not in ckpts.unreadable_steps:
+                    ckpts.save(step, state, position, {"step": step, "time": time.time()})
+                    ckpts.wait()
+                    print(f"[train] saved step {step}, the last sound state: a resume goes on "
+                          "from there", file=sys.stderr)
+                raise
             waits["data_s"] += time.time() - tw
             batch = shard_batch(batch, data_sh)
             position = loader.state_dict()
@@ -220,15 +264,21 @@ def train(config, workdir: str, progress: bool = True) -> dict:
                 _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
                                waits)
                 pending = None
-                ckpts.save(done, state, position, {"step": done, "time": time.time()})
-                last_good = done
+                if done in ckpts.unreadable_steps:  # an unreadable step of an earlier run
+                    print(f"[train] not saving step {done}: its unreadable checkpoint is still "
+                          "in the way (see above)", file=sys.stderr)
+                else:
+                    ckpts.save(done, state, position, {"step": done, "time": time.time()})
+                    last_good = done
                 ckpt_lib.write_json(history_path, history)
                 if val_loader is not None and (done % config.train.val_every == 0
                                                or done == total):
-                    vl = evaluate_loss(eval_fn, state, val_loader, data_sh,
-                                       config.train.val_batches)
-                    scalars.write(done, {"val/loss": vl})
-                    history.append({"step": done, "val_loss": vl})
+                    vl, vm = evaluate_loss(eval_fn, state, val_loader, data_sh,
+                                           config.train.val_batches)
+                    scalars.write(done, {"val/loss": vl, **{f"val/{k}": v
+                                                             for k, v in vm.items()}})
+                    history.append({"step": done, "val_loss": vl,
+                                    **{f"val_{k}": v for k, v in vm.items()}})
                     if math.isfinite(vl):
                         ckpts.save_best(done, state.eval_params, vl)
                 if out_of_time:
@@ -294,7 +344,12 @@ def main(argv=None):
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         compile_cache.enable()
-        summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
+        try:
+            summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
+        except (ckpt_lib.WorkdirBusy, ckpt_lib.WorkdirUnwritable,
+                ckpt_lib.CheckpointUnreadable, rlds.DatasetReadError) as err:  # one line
+            print(f"[train] {err}", file=sys.stderr)
+            sys.exit(3)
         print(json.dumps(summary, indent=2))
 
     app.run(_main, argv=argv)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from posa_jax.augment import augment_batch
 from posa_jax.models.policy import PosAPolicy, compute_loss
 
 
@@ -89,9 +90,13 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
     shardings); metrics are float32 scalars."""
     schedule = learning_rate(config.optim)
     warmup = int(config.optim.anchor_warmup_steps)
+    shift = int(config.train.get("shift_pixels", 0))
 
     def step(state: TrainState, batch: dict):
         rng = jax.random.fold_in(state.rng, state.step)
+        if shift:
+            rng, rng_aug = jax.random.split(rng)
+            batch = augment_batch(batch, rng_aug, shift)
         action_weight = jnp.where(state.step < warmup, 0.0, 1.0)
         grad_fn = jax.value_and_grad(
             lambda p: compute_loss(model, p, batch, rng, action_weight, train=True), has_aux=True)

@@ -275,7 +275,7 @@ def test_seeded_variants_train_evaluate_and_resume(tiny_checkpoint, tmp_path, ca
     the same call again redoes nothing (no time left, yet it returns the same cells)."""
     import argparse
     from experiments import paper_tables, runs
-    from posa_jax.evaluate import eval_defaults
+    from posa_jax.config import eval_defaults
     from tests.synthetic import tiny_run_config
     cfg = tiny_run_config(str(tmp_path / "data"))
     cfg.eval = eval_defaults()

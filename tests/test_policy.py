@@ -336,3 +336,60 @@ def test_grasp_recipe_switches(tiny):
                            P.sample_actions(model, trained, moved, key))
     with pytest.raises(ValueError, match="missing input 'grasp_pose'|grasp_pose"):
         P.sample_actions(model, params, {k: obs[k] for k in P.OBS_KEYS}, key)
+
+
+def test_grasp_head_predicts_the_grasp_and_feeds_the_flow(tiny):
+    """``model.grasp_head``: the head's loss trains it toward the demo's grasp (the loss falls
+    under a few Adam steps on one batch, the point error in cm and yaw error in degrees are
+    reported); its token is in the memory; inference needs the hand's yaw, not the grasp; the
+    action loss's gradient does not reach the head (stop-gradient), the grasp loss's does."""
+    from posa_jax.models.grasp import grasp_errors, map_moments
+    config, _, _, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.model.grasp_head = True
+    validate_config(cfg)
+    model, params = build(cfg)
+    # memory: time + 2 cameras x 16 tokens + text + state + predicted grasp
+    assert params["flow"]["memory_pos"].shape[0] == 1 + 32 + 1 + 1 + 1
+    rng = np.random.default_rng(0)
+    yaw = rng.uniform(-np.pi / 2, np.pi / 2, 8)
+    grasp = np.concatenate([rng.normal([0.46, 0.0, 0.03], [0.1, 0.1, 0.01], (8, 3)),
+                            np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], -1)], -1)
+    b = dict(batch, grasp_pose=jnp.asarray(grasp, jnp.float32),
+             hand_yaw=jnp.asarray(rng.uniform(-np.pi, np.pi, 8), jnp.float32))
+    _, metrics = P.compute_loss(model, params, b, jax.random.key(0))
+    assert float(metrics["grasp"]) > 0 and "grasp_yaw_deg" in metrics
+
+    def head_grad(weight):
+        c = cfg.copy_and_resolve_references()
+        c.loss.grasp_weight = weight
+        m, _ = build(c)
+        g = jax.grad(lambda p: P.compute_loss(m, p, b, jax.random.key(0))[0])(params)
+        return tree_abs_max(g["grasp_head"])
+    assert head_grad(0.0) == 0.0 and head_grad(1.0) > 0.0
+
+    tx = make_optimizer(cfg.optim, params)
+    state = init_train_state(params, tx, jax.random.key(1))
+    step = jax.jit(make_train_step(model, cfg, tx))
+    first = None
+    for _ in range(30):
+        state, m = step(state, b)
+        first = float(m["grasp"]) if first is None else first
+    assert float(m["grasp"]) < 0.5 * first
+    obs = {k: b[k][:2] for k in P.OBS_KEYS + ("hand_yaw",)}
+    assert P.sample_actions(model, state.params, obs, jax.random.key(3)).shape[:2] == (2, 30)
+    with pytest.raises(ValueError, match="missing input 'hand_yaw'"):
+        P.sample_actions(model, state.params, {k: obs[k] for k in P.OBS_KEYS}, jax.random.key(3))
+    # closed-form pieces: moments of a two-point distribution; the yaw error folds by pi
+    xs, ys = jnp.array([-1.0, 1.0]), jnp.array([0.0, 0.0])
+    np.testing.assert_allclose(map_moments(jnp.array([0.5, 0.5]), xs, ys), [0, 0, 1, 0, 0],
+                               atol=1e-6)
+    t = jnp.array([[0.46, 0.0, 0.03, np.cos(2 * 1.5), np.sin(2 * 1.5)]], jnp.float32)
+    p = jnp.array([[0.0, 0.0, 0.0, np.cos(2 * -1.5), np.sin(2 * -1.5)]], jnp.float32)
+    e = grasp_errors(p, t, P.ORACLE_CENTER, P.ORACLE_SCALE)
+    np.testing.assert_allclose(float(e["yaw_deg"]), np.degrees(np.pi - 3.0), atol=1e-3)
+    np.testing.assert_allclose(float(e["point_cm"]), 0.0, atol=1e-4)
+    # the turn still to make: a hand already at the grasp yaw needs none
+    rel = P.relative_grasp(t, jnp.array([1.5 - np.pi]))
+    np.testing.assert_allclose(rel[0, 3:], [1.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(rel[0, :3], t[0, :3])

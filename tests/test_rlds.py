@@ -181,3 +181,51 @@ def test_normalize_round_trip_and_floor():
     np.testing.assert_allclose(stats_lib.unnormalize(y, stats, "state"), x, rtol=1e-6)
     with pytest.raises(ValueError, match=r"trailing shape \(3,\) but the statistics have \(2,\)"):
         stats_lib.normalize(np.zeros((3,), np.float32), stats, "action")
+
+
+def test_damaged_shards_are_named(tmp_path, written, episodes):
+    """Bytes overwritten in the train file and the val file cut short: the first bad read
+    names the split, the episode and the file; ``python -m posa_jax.data.check`` lists exactly
+    the episodes that cannot be read (exit status 1), and every episode it does not list reads
+    back bit-exact; ``without`` leaves the bad ones out for training."""
+    import shutil
+    from posa_jax.data.check import check
+    data_dir, path = written
+    copy = tmp_path / "data"
+    shutil.copytree(data_dir, copy)
+    version = copy / os.path.relpath(path, data_dir)
+    train_file = next(version.glob("*-train.array_record-*"))
+    raw = bytearray(train_file.read_bytes())
+    raw[len(raw) // 2: len(raw) // 2 + 64] = b"\xff" * 64
+    train_file.write_bytes(bytes(raw))
+    val_file = next(version.glob("*-val.array_record-*"))
+    val_file.write_bytes(val_file.read_bytes()[: val_file.stat().st_size * 2 // 3])
+
+    report = check(str(copy), progress=False)
+    bad = {(b["split"], b["episode"]) for b in report["bad"]}
+    assert ("val", 0) in bad and any(s == "train" for s, _ in bad)
+    assert all(b["file"] == str(train_file if b["split"] == "train" else val_file)
+               for b in report["bad"])
+    index = source_index(path)
+    for split, ids in index.items():
+        ds = rlds.load_dataset(str(copy), split=split)
+        for j, i in enumerate(ids):
+            if (split, j) in bad:
+                with pytest.raises(rlds.DatasetReadError, match=(
+                        f"cannot read episode {j} of split '{split}' of {version} "
+                        rf"\(file {ds.shard_of(j)}\).*posa_jax.data.check")):
+                    ds[j]
+            else:
+                assert_same_episode(ds[j], episodes[i])
+        kept = ds.without(j for s, j in bad if s == split)
+        assert len(kept) == len(ids) - sum(s == split for s, _ in bad)
+        assert kept.episode_lengths == [ds.episode_lengths[j] for j in range(len(ids))
+                                        if (split, j) not in bad]
+    cli = subprocess.run([sys.executable, "-m", "posa_jax.data.check", str(copy)],
+                         capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 1, cli.stderr[-2000:]
+    assert f"{len(bad)} unreadable" in cli.stdout
+    assert all(f"{s} episode {j} (" in cli.stdout for s, j in bad)
+    clean = subprocess.run([sys.executable, "-m", "posa_jax.data.check", data_dir],
+                           capture_output=True, text=True, timeout=300)
+    assert clean.returncode == 0 and "0 unreadable" in clean.stdout, clean.stderr[-2000:]

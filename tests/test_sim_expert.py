@@ -171,3 +171,33 @@ def test_tcp_yaw_inverts_topdown_rot_and_yaw_gap_folds():
     gap = jax.vmap(expert_lib.yaw_gap)(jnp.asarray([0.1, np.pi + 0.1, 1.5, -1.5]),
                                        jnp.zeros(4))
     np.testing.assert_allclose(gap, [0.1, 0.1, 1.5, 1.5], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_dart_yaw_noise_perturbs_the_hand_not_the_labels(env):
+    """``Expert(yaw_noise=...)``: the executed hand yaw wanders off the commanded one before
+    the close (by more than 10 degrees somewhere), the recorded commanded yaw stays as smooth
+    as the expert's rate limit, and the expert still grasps."""
+    from posa_jax import actions as actions_lib
+    prior = sc.make_prior("basic")
+    seeds = jnp.arange(300, 308)
+    keys = jax.vmap(sc.seed_key)(seeds)
+    targets = jnp.asarray([objects.index_of(n) for n in ("bread", "carrot") * 4])
+    cells = jnp.asarray([(5 * i) % sc.NUM_CELLS for i in range(8)])
+    scenes = jax.vmap(lambda k, t, c: sc.sample(k, prior, t, c))(keys, targets, cells)
+    roll = jax.jit(expert_lib.make_rollout(env, expert_lib.Expert(env, yaw_noise=0.35),
+                                           int(env.cfg.episode_length), with_obs=True))
+    k1 = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    k2 = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+    st, traj = roll(k1, k2, scenes)
+    traj = jax.tree_util.tree_map(np.asarray, traj)
+    commanded = actions_lib.yaw_of_rot6d(traj["action"][..., 3:9].astype(np.float64))
+    hand = actions_lib.yaw_of_rot6d(traj["obs"]["state"][..., 11:17].astype(np.float64))
+    before_close = (traj["action"][..., 16] < 0.5) & ~traj["done"]
+    gap = np.abs(actions_lib.wrap_angle(2 * (commanded - hand))) / 2
+    assert np.degrees(gap[before_close].max()) > 10.0
+    from posa_jax.sim.assets import TIMESTEP
+    dt = float(env.cfg.substeps) * TIMESTEP
+    step = np.abs(actions_lib.wrap_angle(2 * np.diff(commanded, axis=0))) / 2
+    assert step[~traj["done"][1:]].max() <= 1.5 * dt + 1e-4
+    assert np.asarray(st.success).mean() >= 0.75

@@ -167,3 +167,133 @@ def test_data_parallel_on_4_fake_devices_then_resume_on_1(tmp_path, data_dir):
     assert (work / "checkpoints" / "11").is_dir()
     bad = run(cli(tmp_path / "odd", data_dir, "--config.train.batch_size=6"), env=env)
     assert bad.returncode != 0 and "not divisible by the 4 devices" in bad.stderr
+
+
+def tree_bytes(folder):
+    """{relative path: bytes} of every file under ``folder`` (empty when it does not exist)."""
+    folder = pathlib.Path(folder)
+    if not folder.exists():
+        return {}
+    if folder.is_file():
+        return {folder.name: folder.read_bytes()}
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def test_a_second_trainer_on_a_locked_workdir_exits_at_once(tmp_path, data_dir):
+    """While one process holds the workdir, `train` stops within seconds, names the holder in
+    one line (no traceback) and writes nothing; once the holder is gone, it trains."""
+    work = tmp_path / "locked"
+    with ckpt_lib.WorkdirLock(str(work)):
+        t0 = time.time()
+        out = run(cli(work, data_dir))
+        took = time.time() - t0
+    assert out.returncode == 3, out.stderr[-2000:]
+    assert f"in use by another training (pid {os.getpid()} on host" in out.stderr
+    assert "Traceback" not in out.stderr and took < 120
+    assert sorted(p.name for p in work.iterdir()) == [".lock"]
+    # a lock file left by a process that is gone does not block
+    (work / ".lock").write_text("pid 999999 on host gone, since long ago\n")
+    out = run(cli(work, data_dir, "--config.train.num_steps=10"))
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_an_unreadable_latest_checkpoint_falls_back_to_the_one_before(tmp_path, data_dir):
+    """A state file cut short: one line names the step and the command to move it aside, the
+    run resumes from the previous step, skips saving over the bad one, and leaves it byte for
+    byte as it was; config.json is not rewritten by a run whose restore fails; with
+    ``train.strict_resume`` the run stops instead, in one line."""
+    work = tmp_path / "cut"
+    first = run(cli(work, data_dir, "--config.train.num_steps=20"))
+    assert first.returncode == 0, first.stderr[-2000:]
+    bad = work / "checkpoints" / "20"
+    biggest = max((p for p in bad.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 3])
+    before = tree_bytes(bad)
+    config_before = (work / "config.json").read_bytes()
+
+    strict = run(cli(work, data_dir, "--config.train.num_steps=30",
+                     "--config.train.strict_resume=True", "--config.loss.lam=0.5"))
+    assert strict.returncode == 3, strict.stderr[-2000:]
+    assert "checkpoint step 20" in strict.stderr and f"mv {bad} {bad}.unreadable" in strict.stderr
+    assert "Traceback" not in strict.stderr
+    assert (work / "config.json").read_bytes() == config_before
+
+    out = run(cli(work, data_dir, "--config.train.num_steps=30"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "checkpoint step 20 is unreadable" in out.stderr
+    assert "resumed" in out.stderr and "at step 10" in out.stderr
+    assert "not saving step 20" in out.stderr
+    assert tree_bytes(bad) == before
+    ck = ckpt_lib.RunCheckpoints(str(work))
+    assert ck.latest_step() == 30
+    ck.close()
+
+
+def test_an_unwritable_checkpoints_folder_fails_before_the_first_step(tmp_path, data_dir):
+    """A run that could not save stops before training, in one line naming the folder, and
+    leaves best/, the export, the history and the config byte-identical."""
+    work = tmp_path / "ro"
+    first = run(cli(work, data_dir, "--config.train.num_steps=10"))
+    assert first.returncode == 0, first.stderr[-2000:]
+    keep = ("best", "export", "train_history.json", "config.json")
+    before = {k: tree_bytes(work / k) for k in keep}
+    ckpts = work / "checkpoints"
+    if os.geteuid() == 0:   # root writes through permission bits: put a file in the way
+        import shutil
+        shutil.rmtree(ckpts)
+        ckpts.write_text("not a folder")
+    else:
+        ckpts.chmod(0o555)
+    try:
+        out = run(cli(work, data_dir, "--config.train.num_steps=20"))
+    finally:
+        if ckpts.is_dir():
+            ckpts.chmod(0o755)
+    assert out.returncode == 3, out.stderr[-2000:]
+    assert f"cannot write in {ckpts}" in out.stderr and "Traceback" not in out.stderr
+    assert "train:" not in out.stderr           # no step ran (no progress bar)
+    assert {k: tree_bytes(work / k) for k in keep} == before
+
+
+def test_a_sim_image_size_unlike_the_model_is_refused(tmp_path, data_dir):
+    from posa_jax.sim.defaults import sim_config
+    from posa_jax.train import train
+    cfg = load_config("tiny")
+    cfg.data.dir = data_dir
+    cfg.sim = sim_config()
+    cfg.sim.image_size = 48
+    with pytest.raises(ValueError, match="config.sim.image_size=48 differs from "
+                                         "config.model.image_size=32"):
+        train(cfg, str(tmp_path / "sim"), progress=False)
+    assert not (tmp_path / "sim").exists()
+
+
+def test_a_damaged_dataset_stops_the_run_naming_the_episode(tmp_path, data_dir):
+    """Bytes overwritten in the train file: the run stops at the first bad read with the
+    split, episode and file in one line; with ``data.skip_bad_episodes`` it names each episode
+    it leaves out and trains on the rest."""
+    import shutil
+    from posa_jax.data.check import check
+    copy = tmp_path / "data"
+    shard = None
+    for frac in (0.5, 0.3, 0.7, 0.2, 0.8, 0.1, 0.9):   # where only some episodes break
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(data_dir, copy)
+        shard = next(copy.rglob("*-train.array_record-*"))
+        raw = bytearray(shard.read_bytes())
+        at = int(len(raw) * frac)
+        raw[at: at + 64] = b"\xff" * 64
+        shard.write_bytes(bytes(raw))
+        bad = [b for b in check(str(copy), progress=False)["bad"] if b["split"] == "train"]
+        if 0 < len(bad) < 4:
+            break
+    assert 0 < len(bad) < 4, "no corruption that leaves some episodes readable"
+    out = run(cli(tmp_path / "bad", str(copy), "--config.train.num_steps=10"))
+    assert out.returncode == 3, out.stderr[-2000:]
+    assert "cannot read episode" in out.stderr and "of split 'train'" in out.stderr
+    assert str(shard) in out.stderr and "Traceback" not in out.stderr
+    skip = run(cli(tmp_path / "skip", str(copy), "--config.train.num_steps=10",
+                   "--config.data.skip_bad_episodes=True"))
+    assert skip.returncode == 0, skip.stderr[-2000:]
+    assert skip.stderr.count("[train] skipping train episode") == len(bad)

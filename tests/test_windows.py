@@ -180,7 +180,7 @@ def test_batch_keys_and_dtypes(written):
             "tokens": (np.int32, (8, 48)), "ee_pos": (np.float32, (8, 3)),
             "task_point": (np.float32, (8, 3)), "task_valid": (np.bool_, (8,)),
             "cam_K": (np.float32, (8, 2, 3, 3)), "cam_pose": (np.float32, (8, 2, 4, 4)),
-            "grasp_pose": (np.float32, (8, 5))}
+            "grasp_pose": (np.float32, (8, 5)), "hand_yaw": (np.float32, (8,))}
     assert {k: (v.dtype.type, v.shape) for k, v in batch.items()} == want
 
 
@@ -207,6 +207,8 @@ def test_ee_action_chunks_and_grasp_pose(written, episodes):
         np.testing.assert_allclose(actions_lib.wrap_angle(back[:, 3] - cmd[idx, 3]), 0,
                                    atol=2e-5)
         np.testing.assert_array_equal(back[:, 4], cmd[idx, 4] > 0.5)
+        hand = actions_lib.yaw_of_rot6d(np.asarray(want["state"][t, 11:17], np.float64))
+        np.testing.assert_allclose(w["hand_yaw"], hand, atol=1e-6)
     close = windows.first_close_index(want["gripper_closed"])
     yaw = actions_lib.yaw_of_rot6d(want["action"][close, 3:9].astype(np.float64))
     np.testing.assert_allclose(w["grasp_pose"], np.r_[want["ee_pos"][close], np.cos(2 * yaw),

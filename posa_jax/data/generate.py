@@ -55,9 +55,12 @@ def demo_scenes(prior: scene_lib.ScenePrior, seeds, targets, cells, new_distract
     return scenes, k_env, k_exp
 
 
-def make_batch_fn(env: GraspEnv, prior: scene_lib.ScenePrior, num_steps: int):
-    """jit fn(seeds [B] int, targets [B] int, cells [B] int) -> (final EnvState, traj)."""
-    rollout = expert_lib.make_rollout(env, expert_lib.Expert(env), num_steps, with_obs=True)
+def make_batch_fn(env: GraspEnv, prior: scene_lib.ScenePrior, num_steps: int,
+                  yaw_noise: float = 0.0):
+    """jit fn(seeds [B] int, targets [B] int, cells [B] int) -> (final EnvState, traj);
+    ``yaw_noise``: the expert's executed-yaw perturbations (``sim.expert.Expert``)."""
+    rollout = expert_lib.make_rollout(env, expert_lib.Expert(env, yaw_noise=yaw_noise),
+                                      num_steps, with_obs=True)
 
     def run(seeds, targets, cells):
         scenes, k_env, k_exp = demo_scenes(prior, seeds, targets, cells)
@@ -110,7 +113,8 @@ def generate(config, progress: bool = True) -> tuple[list[dict], dict]:
     names = names or [objects.NAMES[i] for i in prior.targets]
     tasks = tasks_from_config(gc, names)
     B = int(gc.batch_size)
-    run = make_batch_fn(env, prior, int(sc.episode_length))
+    run = make_batch_fn(env, prior, int(sc.episode_length),
+                        float(config.generate.get("yaw_noise", 0.0)))
     episodes, steps, t0, t_compile = [], 0, time.time(), None
     bar = tqdm(total=len(tasks), desc="demos", disable=not progress)
     for start in range(0, len(tasks), B):

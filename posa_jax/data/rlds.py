@@ -301,6 +301,10 @@ def dataset_path(data_dir: str, name: str = DEFAULT_NAME, version: str | None = 
     return os.path.join(data_dir, name, max(versions, key=tfds.core.Version))
 
 
+class DatasetReadError(RuntimeError):
+    """An episode of a written dataset cannot be read or decoded (the message names it)."""
+
+
 @dataclasses.dataclass
 class EpisodeDataset:
     """One split of a written dataset, read through ``tfds.data_source`` (no TensorFlow).
@@ -319,11 +323,56 @@ class EpisodeDataset:
         return len(self.source)
 
     def __getitem__(self, i: int) -> dict:
-        return from_rlds(self.source[int(i)])
+        try:
+            return from_rlds(self.source[int(i)])
+        except Exception as err:  # array_record / TFDS decoding raise many kinds
+            raise DatasetReadError(self.read_error(int(i), err)) from err
+
+    def shard_of(self, i: int) -> str:
+        """The file that holds episode i of this split ('?' if the metadata does not say)."""
+        try:
+            split = self.info.splits[self.split]
+            ends = np.cumsum(split.shard_lengths)
+            return os.path.join(self.path, split.filenames[int(np.searchsorted(ends, i,
+                                                                                "right"))])
+        except Exception:  # noqa: BLE001 (metadata of another TFDS version)
+            return "?"
+
+    def read_error(self, i: int, err: BaseException) -> str:
+        why = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        return (f"cannot read episode {i} of split {self.split!r} of {self.path} (file "
+                f"{self.shard_of(i)}): {type(err).__name__}: {why}. List every bad episode with "
+                f"`python -m posa_jax.data.check {os.path.dirname(os.path.dirname(self.path))}`, "
+                "then regenerate the dataset (data.generate with overwrite) or train with "
+                "--config.data.skip_bad_episodes=True")
 
     @property
     def stats(self) -> dict:
         return stats_lib.load_stats(os.path.join(self.path, STATS_FILE))
+
+    def without(self, bad: Iterable[int]) -> "EpisodeSubset":
+        """This split less the episodes ``bad`` (e.g. those ``data.check`` found damaged)."""
+        bad = set(int(i) for i in bad)
+        return EpisodeSubset(self, [i for i in range(len(self)) if i not in bad])
+
+
+class EpisodeSubset(Sequence):
+    """Some episodes of an ``EpisodeDataset``, with the same attributes the loader reads."""
+
+    def __init__(self, base: EpisodeDataset, indices: Sequence[int]):
+        self.base, self.indices = base, list(indices)
+        self.path, self.split, self.info = base.path, base.split, base.info
+        self.episode_lengths = [base.episode_lengths[i] for i in self.indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i):
+        return self.base[self.indices[i]]
+
+    @property
+    def stats(self) -> dict:
+        return self.base.stats
 
 
 def load_dataset(data_dir: str, name: str = DEFAULT_NAME, split: str = "train",

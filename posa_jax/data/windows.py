@@ -17,7 +17,10 @@ width, L = tokenizer context)::
     task_point   float32 [3]           ee position at the next gripper event (zeros if none)
     task_valid   bool    []            whether there is a next gripper event
     grasp_pose   float32 [5]           the demo's grasp (``grasp_pose``): the oracle's
-                                       privileged input (``config.model.oracle``)
+                                       privileged input (``config.model.oracle``) and
+                                       the grasp head's target (``config.model.grasp_head``)
+    hand_yaw     float32 []            the TCP's top-down yaw at t (the grasp head's target is
+                                       the grasp yaw relative to it)
     cam_K        float32 [C, 3, 3]     intrinsics at t
     cam_pose     float32 [C, 4, 4]     world-from-camera at t
 
@@ -130,6 +133,8 @@ def window_at(prep: Mapping[str, Any], t: int, chunk: int = CHUNK) -> dict[str, 
         "task_point": prep["ee_pos"][event] if valid else np.zeros((3,), np.float32),
         "task_valid": np.bool_(valid),
         "grasp_pose": prep["grasp_pose"],
+        "hand_yaw": np.float32(actions_lib.yaw_of_rot6d(
+            np.asarray(prep["state_raw"][t, 11:17], np.float64))),
         "cam_K": prep["cam_K"][t],
         "cam_pose": prep["cam_pose"][t]}
 

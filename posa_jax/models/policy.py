@@ -32,7 +32,11 @@ supervised maps), behind a stop-gradient so that only the anchor loss shapes the
 z = 3 cm and the two cameras' triangulation (``lift_keypoints``, from the calibrated K and pose
 the anchor targets are projected with).
 ``oracle`` (a diagnostic, privileged) adds the target's true grasp point and yaw as a token: the same
-policy and recipe with perception solved.
+policy and recipe with perception solved. ``grasp_head`` predicts the grasp point and the yaw
+still to turn from the features under the task map (``models.grasp``), supervised by the demo's
+grasp
+(``loss.grasp_weight``), and gives its prediction to the flow as one more token, behind a
+stop-gradient.
 
 Gates (``config.model.refine_gate``): "soft" (the paper's F_ref = M * F_DINO) and two hard
 ones, an experiment of ours, not the paper's: "hard" F_ref = 1[M > refine_threshold] * F_DINO and
@@ -63,6 +67,7 @@ from posa_jax import actions as actions_lib
 from posa_jax import anchors, losses
 from posa_jax.models.anchor import AnchorHead
 from posa_jax.models.flow import FlowTransformer, euler_sample
+from posa_jax.models.grasp import GraspHead, grasp_errors, map_moments, pool
 from posa_jax.models.text import TextEncoder
 from posa_jax.models.vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD, ViT, \
     normalize_images
@@ -213,7 +218,8 @@ class PosAPolicy(nn.Module):
                                        (m.num_cameras, w))
         q_c = self.num_queries * m.num_cameras
         global_tokens = 1 + int(m.get("state_token", True)) + q_c * int(
-            m.get("keypoints", False)) + int(m.get("oracle", False))  # all but the visual ones
+            m.get("keypoints", False)) + int(m.get("oracle", False)) + int(
+            m.get("grasp_head", False))  # all but the visual ones
         self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk, dtype=self.dtype,
                                     global_tokens=global_tokens, **m.flow)
         if m.get("keypoints", False):
@@ -222,6 +228,9 @@ class PosAPolicy(nn.Module):
                                              (self.num_queries * m.num_cameras, w))
         if m.get("oracle", False):
             self.oracle_proj = nn.Dense(w, dtype=self.dtype)
+        if m.get("grasp_head", False):
+            self.grasp_head = GraspHead(m.get("grasp_hidden", 128), dtype=self.dtype)
+            self.grasp_proj = nn.Dense(w, dtype=self.dtype)
         self.log_tau = self.param("log_tau", nn.initializers.constant(lo.log_tau_init), ())
 
     # -- grids -------------------------------------------------------------------------------
@@ -265,17 +274,21 @@ class PosAPolicy(nn.Module):
             f_v = f_i
         refined = weights[..., None].astype(f_v.dtype) * f_v
         return dict(f_x=f_x, f_e=f_e, clip_patches=f_i, anchor_logits=logits, refined=refined,
-                    refine_weights=weights)
+                    refine_weights=weights, visual_patches=f_v)
 
     def observation_tokens(self, images, tokens, state, grasp_pose=None,
-                           cams=None) -> jnp.ndarray:
+                           cams=None, deterministic: bool = True,
+                           hand_yaw=None) -> jnp.ndarray:
         """-> obs tokens [B, S, W] (and the encoder outputs, see ``encode``); S = C*Nd visual
         + 1 text + 1 state (``state_token``) + Q*C keypoints (``keypoints``) + 1 oracle
-        (``oracle``: ``grasp_pose`` [B, 5], required then)."""
+        (``oracle``: ``grasp_pose`` [B, 5], required then) + 1 predicted grasp
+        (``grasp_head``, which needs ``hand_yaw`` [B], the TCP's yaw; its prediction [B, 5]
+        is added to the dict as ``grasp_pred``)."""
         enc = self.encode(images, tokens)
-        return self._obs_from(enc, state, grasp_pose, cams), enc
+        return self._obs_from(enc, state, grasp_pose, cams, deterministic, hand_yaw), enc
 
-    def _obs_from(self, enc, state, grasp_pose=None, cams=None):
+    def _obs_from(self, enc, state, grasp_pose=None, cams=None, deterministic=True,
+                  hand_yaw=None):
         m = self.config.model
         vis = self.visual_proj(enc["refined"]) + self.camera_embed[None, :, None].astype(
             self.dtype)
@@ -298,6 +311,7 @@ class PosAPolicy(nn.Module):
                                      "'cam_K' [B, C, 3, 3] and 'cam_pose' [B, C, 4, 4]")
                 pts = lift_keypoints(kp, cams[0], cams[1], m.image_size, ORACLE_CENTER[2])
                 pts = (pts - jnp.asarray(ORACLE_CENTER)) / jnp.asarray(ORACLE_SCALE)
+                enc["keypoint_points"] = pts                                # [B,Q,C+1,3]
                 tri = jnp.broadcast_to(pts[:, :, c:], (b, q, c, 3))
                 parts_kp += [pts[:, :, :c, :2], tri]
             code = jnp.concatenate(parts_kp, -1).reshape(b, q * c, -1)     # [B, Q*C, F]
@@ -311,7 +325,62 @@ class PosAPolicy(nn.Module):
             g = jnp.concatenate([(g[:, :3] - jnp.asarray(ORACLE_CENTER)) / jnp.asarray(
                 ORACLE_SCALE), g[:, 3:] * float(m.get("oracle_yaw", True))], -1)
             parts.append(self.oracle_proj(g)[:, None].astype(vis.dtype))
+        if m.get("grasp_head", False):
+            if hand_yaw is None:
+                raise ValueError("config.model.grasp_head=True needs 'hand_yaw' [B], the TCP's "
+                                 "top-down yaw (the loader and LearnedPolicy provide it)")
+            hand_yaw = hand_yaw.astype(jnp.float32)
+            enc["grasp_pred"] = self._grasp(enc, hand_yaw)
+            g = jax.lax.stop_gradient(enc["grasp_pred"])
+            if not deterministic:
+                g = self._grasp_noise(g)
+            # the flow reads the world grasp and the turn still to make (both from the head)
+            g = jnp.concatenate([g, relative_grasp(g, hand_yaw)[:, 3:]], -1)
+            parts.append(self.grasp_proj(g)[:, None].astype(vis.dtype))
         return jnp.concatenate(parts, axis=1)
+
+    def _grasp_noise(self, g):
+        """Training only: the head's grasp [B, 5] as the flow sees it, with Gaussian noise of
+        ``model.grasp_noise_m`` metres on the point and ``grasp_noise_rad`` on the yaw, so the
+        flow does not learn to trust the head more than held-out scenes allow (the head fits
+        its training scenes better than new ones)."""
+        m = self.config.model
+        sp, sy = float(m.get("grasp_noise_m", 0.0)), float(m.get("grasp_noise_rad", 0.0))
+        if sp <= 0 and sy <= 0:
+            return g
+        k1, k2 = jax.random.split(self.make_rng("dropout"))
+        point = g[:, :3] + sp * jax.random.normal(k1, g[:, :3].shape) / jnp.asarray(
+            ORACLE_SCALE)
+        turn = 2.0 * sy * jax.random.normal(k2, g[:, :1].shape)   # the code is of 2 yaw
+        c, s = jnp.cos(turn), jnp.sin(turn)
+        yaw = jnp.concatenate([g[:, 3:4] * c - g[:, 4:5] * s, g[:, 3:4] * s + g[:, 4:5] * c], -1)
+        return jnp.concatenate([point, yaw], -1)
+
+    def _grasp(self, enc, hand_yaw):
+        """The grasp head on the CLIP and DINOv2 tokens pooled by the task map, the maps'
+        moments and the hand's yaw [B] -> the world grasp [B, 5]."""
+        p = jax.nn.softmax(jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(
+            jnp.float32), axis=-1)                                               # [B, C, N]
+        xs, ys = patch_centres(self.clip_grid)
+        peak = jax.nn.sigmoid(jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(
+            jnp.float32).max(-1))
+        mom = map_moments(p, xs, ys)
+        b = p.shape[0]
+        if "keypoint_points" in enc:  # the lifted points (K-consistent under shifted crops)
+            where = jax.lax.stop_gradient(enc["keypoint_points"][:, 0]).reshape(b, -1)
+            mom = mom[..., 2:]
+        else:
+            where = jnp.zeros((b, 0), jnp.float32)
+        moments = jnp.concatenate([mom, peak[..., None]], -1).reshape(b, -1)
+        moments = jnp.concatenate([moments, where], -1)
+        pooled = [pool(p, enc["clip_patches"])]
+        if self.config.model.vision_backbone == "dino":
+            pd = resize_maps(p, self.clip_grid, self.visual_grid)
+            pd = pd / jnp.maximum(pd.sum(-1, keepdims=True), 1e-6)
+            pooled.append(pool(pd, enc["visual_patches"]))
+        pooled = jnp.concatenate([x.astype(jnp.float32) for x in pooled], -1)
+        hand = jnp.stack([jnp.cos(2 * hand_yaw), jnp.sin(2 * hand_yaw)], -1)
+        return self.grasp_head(pooled, moments, hand)
 
     def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True, memory=None):
         """x_tau [B, T, A], tau [B], obs [B, S, W] -> v [B, T, A] float32 (``memory``: the
@@ -323,8 +392,9 @@ class PosAPolicy(nn.Module):
         return self.flow(None, None, obs_tokens, memory_only=True)
 
     def __call__(self, images, tokens, state, x_tau, tau, deterministic: bool = True,
-                 grasp_pose=None, cams=None):
-        obs, enc = self.observation_tokens(images, tokens, state, grasp_pose, cams)
+                 grasp_pose=None, cams=None, hand_yaw=None):
+        obs, enc = self.observation_tokens(images, tokens, state, grasp_pose, cams,
+                                           hand_yaw=hand_yaw)
         return self.velocity(x_tau, tau, obs, deterministic), enc
 
     def loss_terms(self, batch: dict, z0: jnp.ndarray, tau: jnp.ndarray,
@@ -335,7 +405,8 @@ class PosAPolicy(nn.Module):
         m, lo = self.config.model, self.config.loss
         obs, enc = self.observation_tokens(batch["images"], batch["tokens"], batch["state"],
                                            batch.get("grasp_pose"),
-                                           (batch["cam_K"], batch["cam_pose"]))
+                                           (batch["cam_K"], batch["cam_pose"]), deterministic,
+                                           batch.get("hand_yaw"))
         x_tau, v_target = losses.flow_interpolate(z0, batch["actions"], tau)
         v = self.velocity(x_tau, tau, obs, deterministic)
         action = losses.flow_loss(v, v_target, batch["action_mask"])
@@ -369,13 +440,18 @@ class PosAPolicy(nn.Module):
             f_e = jnp.zeros_like(f_x[0])
         kp_loss = self.keypoint_loss(logits, batch, q) if lo.get("keypoint_weight", 0.0) > 0 \
             else jnp.zeros(())
+        grasp = grasp_errors(enc["grasp_pred"], batch["grasp_pose"], ORACLE_CENTER,
+                             ORACLE_SCALE) if "grasp_pred" in enc else {}
         z = losses.contrastive_embeddings(f_x, f_e, v_end, end_ok, v_obj, obj_ok)
         # Rows with neither visual cue carry only f_x; they are left out of the pairs.
         contrastive = losses.contrastive_loss(z, instruction_groups(batch["tokens"]),
                                               self.log_tau, valid=obj_ok | end_ok)
-        return dict(action=action, focal=focal, contrastive=contrastive, keypoint=kp_loss,
-                    tau=jnp.exp(self.log_tau), obj_positive=obj_ok.mean(),
-                    task_valid=valid[:, 0].mean())
+        out = dict(action=action, focal=focal, contrastive=contrastive, keypoint=kp_loss,
+                   grasp=grasp.get("loss", jnp.zeros(())), tau=jnp.exp(self.log_tau),
+                   obj_positive=obj_ok.mean(), task_valid=valid[:, 0].mean())
+        if grasp:
+            out.update(grasp_point_cm=grasp["point_cm"], grasp_yaw_deg=grasp["yaw_deg"])
+        return out
 
 
     def keypoint_loss(self, logits, batch, q: int):
@@ -410,20 +486,34 @@ BATCH_KEYS = {
     "task_valid": ("bool", ()),
     "cam_K": ("float32", ("C", 3, 3)),
     "cam_pose": ("float32", ("C", 4, 4)),
-    "grasp_pose": ("float32", (5,)),   # only with config.model.oracle (privileged)
+    "grasp_pose": ("float32", (5,)),   # the oracle's input (privileged); the grasp head's target
+    "hand_yaw": ("float32", ()),       # the TCP's yaw (the grasp head reads it)
 }
 OBS_KEYS = ("images", "tokens", "state")
 
 
 def required_keys(config, keys) -> tuple[str, ...]:
-    """``keys`` less the oracle's privileged input unless ``config.model.oracle``, plus the
+    """``keys`` less the demo's grasp unless the oracle reads it (``config.model.oracle``) or
+    the grasp head learns from it (``config.model.grasp_head``, training keys only), plus the
     cameras when ``config.model.keypoints_3d`` lifts the keypoints."""
     m = config.model
     extra = (("grasp_pose",) if m.get("oracle", False) else ()) + (
         ("cam_K", "cam_pose") if m.get("keypoints", False) and m.get("keypoints_3d", False)
-        else ())
-    keys = tuple(k for k in keys if k != "grasp_pose" or m.get("oracle", False))
+        else ()) + (("hand_yaw",) if m.get("grasp_head", False) else ())
+    keep = {"grasp_pose": m.get("oracle", False) or m.get("grasp_head", False),
+            "hand_yaw": m.get("grasp_head", False)}
+    keys = tuple(k for k in keys if keep.get(k, True))
     return keys + tuple(k for k in extra if k not in keys)
+
+
+def relative_grasp(grasp_pose: jnp.ndarray, hand_yaw: jnp.ndarray) -> jnp.ndarray:
+    """A grasp [B, 5] (point, cos 2y, sin 2y) and the TCP's yaw [B] -> [B, 5]: the same point,
+    and (cos, sin) of 2 (y - hand_yaw), the turn the hand still has to make (what the ee
+    actions command)."""
+    c, s = grasp_pose[:, 3], grasp_pose[:, 4]
+    ch, sh = jnp.cos(2 * hand_yaw), jnp.sin(2 * hand_yaw)
+    return jnp.concatenate([grasp_pose[:, :3], jnp.stack([c * ch + s * sh, s * ch - c * sh],
+                                                         -1)], -1)
 
 
 def instruction_groups(tokens: jnp.ndarray) -> jnp.ndarray:
@@ -481,8 +571,9 @@ def init_params(model: PosAPolicy, rng: jax.Array, batch_size: int = 1):
     cams = (jnp.broadcast_to(jnp.eye(3) * jnp.array([sym["H"], sym["H"], 1.0]),
                              (batch_size, sym["C"], 3, 3)),
             jnp.broadcast_to(jnp.eye(4), (batch_size, sym["C"], 4, 4)))
+    hand = jnp.zeros((batch_size,), jnp.float32)
     return model.init(rng, images, tokens, state, x, tau, grasp_pose=grasp,
-                      cams=cams)["params"]
+                      cams=cams, hand_yaw=hand)["params"]
 
 
 def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
@@ -505,7 +596,8 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
     anchor = losses.anchor_loss(terms["focal"], contrastive, lo.alpha) if lo.use_anchor_loss \
         else jnp.zeros(())
     anchor = anchor + lo.get("keypoint_weight", 0.0) * terms["keypoint"]
-    loss = losses.total_loss(action_weight * terms["action"], anchor, lo.lam)
+    loss = losses.total_loss(action_weight * terms["action"], anchor, lo.lam) + \
+        lo.get("grasp_weight", 0.0) * terms["grasp"]
     metrics = dict(terms, anchor=anchor, loss=loss)
     return loss, metrics
 
@@ -527,7 +619,7 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     variables = {"params": params}
     cams = (obs["cam_K"], obs["cam_pose"]) if "cam_K" in obs else None
     obs_tokens, enc = model.apply(variables, obs["images"], obs["tokens"], obs["state"],
-                                  obs.get("grasp_pose"), cams,
+                                  obs.get("grasp_pose"), cams, True, obs.get("hand_yaw"),
                                   method=PosAPolicy.observation_tokens)
     z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, actions_lib.chunk_width(m)),
                            jnp.float32)

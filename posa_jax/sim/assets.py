@@ -18,7 +18,7 @@ Public names (stable; the renderer and the env look them up):
   lights   "sun" (directional)
   materials "default", "table_mat" (mjx.ray needs at least one material in the model)
 
-Contacts, chosen for MJX speed (DESIGN.md sec 7): object geoms vs the table plane, object geoms
+Contacts, chosen for MJX speed (docs/design.md sec 7): object geoms vs the table plane, object geoms
 vs the pads, and the pads vs the table. contype/conaffinity bits: objects (1, 0), table (0, 3),
 pads (2, 1), everything else (0, 0). Objects do not touch each other (placements never overlap;
 a carried target passing through a distractor is not modelled). The pads touching the table

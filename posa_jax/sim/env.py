@@ -6,7 +6,7 @@
     obs = env.observe(state)               # dict, see ``observe``
 vmap over (rng, scene) / state for batches; jit the methods (self is static).
 
-Action [17] (DESIGN.md sec 3): ee position 3 + 6D rotation 6 + joint targets 7 + gripper 1.
+Action [17] (docs/design.md sec 3): ee position 3 + 6D rotation 6 + joint targets 7 + gripper 1.
 The sim executes the joint targets (clipped to the joint ranges) and the gripper command
 g in [0, 1] (0 open, 1 closed; each finger's position target is FINGER_MAX * (1 - g)); the ee
 part is carried for the policy and ignored by the physics. One control step = ``substeps``

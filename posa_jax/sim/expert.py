@@ -50,6 +50,7 @@ class ExpertState:
     close_steps: jax.Array  # [] int32
     noise_std: jax.Array  # [] m
     offset: jax.Array     # [2] m approach error (zero if no correction this episode)
+    yaw_off: jax.Array = 0.0  # [] rad executed-yaw perturbation (``yaw_noise``; not in labels)
 
 
 def _yaw_of_quat(q):
@@ -84,8 +85,13 @@ def yaw_gap(a, b):
 class Expert:
     """Holds the env (static); ``init`` and ``act`` are pure in their array arguments."""
 
-    def __init__(self, env: GraspEnv, p_correction: float = 0.3):
+    def __init__(self, env: GraspEnv, p_correction: float = 0.3, yaw_noise: float = 0.0):
+        """``yaw_noise`` > 0 (rad): DART-style perturbations of the executed hand yaw (an
+        Ornstein-Uhlenbeck process of that stationary std, off from the close on). The recorded
+        action keeps the clean commanded yaw, so the demos show the turn back from wherever the
+        hand is, and the hand's yaw stops telling the grasp yaw once the expert has turned."""
         self.env = env
+        self.yaw_noise = float(yaw_noise)
         self.p_correction = float(p_correction)
         self.q_home = jnp.asarray(assets.HOME_QPOS, jnp.float32)
         self.dt = float(env.cfg.substeps) * assets.TIMESTEP
@@ -107,7 +113,8 @@ class Expert:
             v_max=u(ks[1], 0.18, 0.32), v_desc=u(ks[2], 0.12, 0.2), gain=u(ks[3], 2.5, 5.0),
             hover=u(ks[4], 0.06, 0.12), lift=u(ks[5], 0.10, 0.15),
             close_steps=jax.random.randint(ks[6], (), 6, 11).astype(jnp.int32),
-            noise_std=u(ks[11], 0.0008, 0.0025), offset=offset.astype(jnp.float32))
+            noise_std=u(ks[11], 0.0008, 0.0025), offset=offset.astype(jnp.float32),
+            yaw_off=jnp.zeros((), jnp.float32))
 
     def grasp_pose(self, state: EnvState):
         """(grasp point [3], folded grasp yaw []) of the target from its current pose."""
@@ -167,7 +174,13 @@ class Expert:
         yaw_cmd = est.yaw_cmd + jnp.clip(dyaw, -1.5 * self.dt, 1.5 * self.dt)
         R_cmd = topdown_rot(yaw_cmd)
         target = p_cmd + noise
-        q_t = self.ik(d, target, R_cmd)
+        yaw_off = est.yaw_off
+        if self.yaw_noise > 0:  # static: without it the key stream is the one it always was
+            rng, ky = jax.random.split(rng)
+            yaw_off = 0.95 * yaw_off + self.yaw_noise * jnp.sqrt(1 - 0.95 ** 2) * \
+                jax.random.normal(ky, ())
+            yaw_off = jnp.where(ph >= CLOSE, 0.0, yaw_off).astype(jnp.float32)
+        q_t = self.ik(d, target, topdown_rot(yaw_cmd + yaw_off) if self.yaw_noise > 0 else R_cmd)
         # phase transitions on the measured TCP
         err = jnp.linalg.norm(ee - goal)
         cmd_at_goal = dist < 1e-3
@@ -184,7 +197,7 @@ class Expert:
         grip = jnp.where(ph >= CLOSE, 1.0, 0.0)
         action = jnp.concatenate([target, rot6d(R_cmd), q_t, grip[None]]).astype(jnp.float32)
         return action, est.replace(phase=nxt, timer=timer, p_cmd=p_cmd, yaw_cmd=yaw_cmd,
-                                   noise=noise, rng=rng)
+                                   noise=noise, rng=rng, yaw_off=yaw_off)
 
 
 def make_rollout(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool = True):
