@@ -169,6 +169,23 @@ def test_data_parallel_on_4_fake_devices_then_resume_on_1(tmp_path, data_dir):
     assert bad.returncode != 0 and "not divisible by the 4 devices" in bad.stderr
 
 
+@pytest.fixture(scope="module")
+def trained_20(tmp_path_factory, data_dir):
+    """A workdir trained for 20 steps (checkpoints 10 and 20, best, export, history); tests
+    copy it before they damage it."""
+    work = tmp_path_factory.mktemp("trained") / "w"
+    out = run(cli(work, data_dir, "--config.train.num_steps=20"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    return work
+
+
+def copy_workdir(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    (dst / ".lock").unlink(missing_ok=True)
+    return dst
+
+
 def tree_bytes(folder):
     """{relative path: bytes} of every file under ``folder`` (empty when it does not exist)."""
     folder = pathlib.Path(folder)
@@ -192,20 +209,17 @@ def test_a_second_trainer_on_a_locked_workdir_exits_at_once(tmp_path, data_dir):
     assert f"in use by another training (pid {os.getpid()} on host" in out.stderr
     assert "Traceback" not in out.stderr and took < 120
     assert sorted(p.name for p in work.iterdir()) == [".lock"]
-    # a lock file left by a process that is gone does not block
-    (work / ".lock").write_text("pid 999999 on host gone, since long ago\n")
-    out = run(cli(work, data_dir, "--config.train.num_steps=10"))
-    assert out.returncode == 0, out.stderr[-2000:]
 
 
-def test_an_unreadable_latest_checkpoint_falls_back_to_the_one_before(tmp_path, data_dir):
+def test_an_unreadable_latest_checkpoint_falls_back_to_the_one_before(tmp_path, data_dir,
+                                                                      trained_20):
     """A state file cut short: one line names the step and the command to move it aside, the
     run resumes from the previous step, skips saving over the bad one, and leaves it byte for
     byte as it was; config.json is not rewritten by a run whose restore fails; with
-    ``train.strict_resume`` the run stops instead, in one line."""
-    work = tmp_path / "cut"
-    first = run(cli(work, data_dir, "--config.train.num_steps=20"))
-    assert first.returncode == 0, first.stderr[-2000:]
+    ``train.strict_resume`` the run stops instead, in one line. (The workdir also holds a
+    stale lock file from a process that is gone: it does not block.)"""
+    work = copy_workdir(trained_20, tmp_path / "cut")
+    (work / ".lock").write_text("pid 999999 on host gone, since long ago\n")  # stale: no block
     bad = work / "checkpoints" / "20"
     biggest = max((p for p in bad.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
     biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 3])
@@ -230,12 +244,11 @@ def test_an_unreadable_latest_checkpoint_falls_back_to_the_one_before(tmp_path, 
     ck.close()
 
 
-def test_an_unwritable_checkpoints_folder_fails_before_the_first_step(tmp_path, data_dir):
+def test_an_unwritable_checkpoints_folder_fails_before_the_first_step(tmp_path, data_dir,
+                                                                      trained_20):
     """A run that could not save stops before training, in one line naming the folder, and
     leaves best/, the export, the history and the config byte-identical."""
-    work = tmp_path / "ro"
-    first = run(cli(work, data_dir, "--config.train.num_steps=10"))
-    assert first.returncode == 0, first.stderr[-2000:]
+    work = copy_workdir(trained_20, tmp_path / "ro")
     keep = ("best", "export", "train_history.json", "config.json")
     before = {k: tree_bytes(work / k) for k in keep}
     ckpts = work / "checkpoints"
@@ -246,7 +259,7 @@ def test_an_unwritable_checkpoints_folder_fails_before_the_first_step(tmp_path, 
     else:
         ckpts.chmod(0o555)
     try:
-        out = run(cli(work, data_dir, "--config.train.num_steps=20"))
+        out = run(cli(work, data_dir, "--config.train.num_steps=30"))
     finally:
         if ckpts.is_dir():
             ckpts.chmod(0o755)
