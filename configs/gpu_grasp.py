@@ -1,38 +1,38 @@
-"""The CPU grasping recipe at GPU scale: all six training objects, 600 demos, batch 128.
+"""The CPU grasping recipe on three times the scenes: bread and carrot, 600 demos, batch 128.
 
     python -m posa_jax.data.generate --config configs/gpu_grasp.py
     python -m posa_jax.train --config configs/gpu_grasp.py --workdir runs/gpu_grasp
     python -m posa_jax.evaluate --config configs/gpu_grasp.py --checkpoint runs/gpu_grasp
 
 The model and the recipe are configs/quickstart.py's (48 px, the tiny encoders, the grasp
-head, random shifts); only the data, the batch and the evaluation grow. One device call runs
-it all: experiments/gpu_grasp.sh.
+head, random shifts); only the data (12 demos per grid cell and object against
+configs/cpu_grasp.py's 4: the CPU runs overfit their 177 scenes), the batch and the evaluation
+grow. One device call runs it all: experiments/gpu_grasp.sh.
 """
 
 import os
 
 from posa_jax.config import load_config_file
-from posa_jax.sim import objects
 
 
 def get_config():
     c = load_config_file(os.path.join(os.path.dirname(__file__), "quickstart.py"))
-    c.generate.objects = objects.TRAIN_NAMES   # 6 objects x 25 cells x 4 = 600 demos
-    c.generate.demos_per_cell = 4
+    c.generate.objects = ("bread", "carrot")   # 2 objects x 25 cells x 12 = 600 demos
+    c.generate.demos_per_cell = 12
     c.generate.batch_size = 600
     c.data.dir = "runs/gpu_grasp/data"
     c.data.name = "posa_gpu_grasp"
     c.data.decode_threads = 4
     c.train.batch_size = 128
-    c.train.num_epochs = 20.0
+    c.train.num_epochs = 16.0
     c.train.log_every = 100
     c.train.checkpoint_every = 2000
     c.train.val_every = 2000
     c.optim.warmup_steps = 200
     c.optim.anchor_warmup_steps = 200
-    c.eval.objects = ()                        # each condition's own targets
+    c.eval.objects = c.generate.objects        # unseen_objects: its held-out set
     c.eval.conditions = "basic,unseen_background,unseen_lighting,distractors,unseen_objects"
-    c.eval.trials = 17                         # per object: 102 basic episodes
+    c.eval.trials = 50                         # per object: 100 basic episodes
     c.eval.max_batch = 512
     c.eval.videos = 0
     c.eval.expert = False

@@ -84,6 +84,8 @@ def base_config() -> ml_collections.ConfigDict:
     m.oracle_yaw = True            # ... and its grasp yaw (False: the position alone)
     m.grasp_head = False           # the oracle's grasp predicted from the task map's features
     m.grasp_hidden = 128           # ... its MLP width (posa_jax.models.grasp)
+    m.grasp_frame = "world"        # ... "world": the grasp yaw (reads the hand's yaw too);
+    #                                "hand": the turn still to make, from the images alone
     m.grasp_noise_m = 0.0          # ... training noise on the point the flow reads (metres)
     m.grasp_noise_rad = 0.0        # ... and on its yaw (radians)
     m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)
@@ -272,6 +274,8 @@ def validate_config(cfg: ml_collections.ConfigDict,
         raise ValueError(f"config.sim.image_size={cfg.sim.image_size} differs from "
                          f"config.model.image_size={m.image_size}: the policy would be judged on "
                          "images of another size than it sees; set both to the same value")
+    if m.get("grasp_frame", "world") not in ("world", "hand"):
+        raise ValueError(f"config.model.grasp_frame={m.grasp_frame!r}; valid: 'world', 'hand'")
     if m.get("grasp_head", False) and cfg.loss.get("grasp_weight", 1.0) <= 0:
         raise ValueError("config.model.grasp_head=True needs config.loss.grasp_weight > 0 "
                          "(the head learns only from that loss)")

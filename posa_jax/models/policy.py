@@ -335,7 +335,10 @@ class PosAPolicy(nn.Module):
             if not deterministic:
                 g = self._grasp_noise(g)
             # the flow reads the world grasp and the turn still to make (both from the head)
-            g = jnp.concatenate([g, relative_grasp(g, hand_yaw)[:, 3:]], -1)
+            if m.get("grasp_frame", "world") == "hand":   # the head gives the turn
+                g = jnp.concatenate([relative_grasp(g, -hand_yaw), g[:, 3:]], -1)
+            else:
+                g = jnp.concatenate([g, relative_grasp(g, hand_yaw)[:, 3:]], -1)
             parts.append(self.grasp_proj(g)[:, None].astype(vis.dtype))
         return jnp.concatenate(parts, axis=1)
 
@@ -380,6 +383,8 @@ class PosAPolicy(nn.Module):
             pooled.append(pool(pd, enc["visual_patches"]))
         pooled = jnp.concatenate([x.astype(jnp.float32) for x in pooled], -1)
         hand = jnp.stack([jnp.cos(2 * hand_yaw), jnp.sin(2 * hand_yaw)], -1)
+        if self.config.model.get("grasp_frame", "world") == "hand":
+            hand = jnp.zeros_like(hand)   # the turn is read off the images alone
         return self.grasp_head(pooled, moments, hand)
 
     def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True, memory=None):
@@ -440,7 +445,10 @@ class PosAPolicy(nn.Module):
             f_e = jnp.zeros_like(f_x[0])
         kp_loss = self.keypoint_loss(logits, batch, q) if lo.get("keypoint_weight", 0.0) > 0 \
             else jnp.zeros(())
-        grasp = grasp_errors(enc["grasp_pred"], batch["grasp_pose"], ORACLE_CENTER,
+        target = batch.get("grasp_pose")
+        if "grasp_pred" in enc and m.get("grasp_frame", "world") == "hand":
+            target = relative_grasp(target, batch["hand_yaw"])
+        grasp = grasp_errors(enc["grasp_pred"], target, ORACLE_CENTER,
                              ORACLE_SCALE) if "grasp_pred" in enc else {}
         z = losses.contrastive_embeddings(f_x, f_e, v_end, end_ok, v_obj, obj_ok)
         # Rows with neither visual cue carry only f_x; they are left out of the pairs.
