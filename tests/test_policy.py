@@ -393,3 +393,33 @@ def test_grasp_head_predicts_the_grasp_and_feeds_the_flow(tiny):
     rel = P.relative_grasp(t, jnp.array([1.5 - np.pi]))
     np.testing.assert_allclose(rel[0, 3:], [1.0, 0.0], atol=1e-5)
     np.testing.assert_allclose(rel[0, :3], t[0, :3])
+
+
+def test_grasp_frames(tiny):
+    """``model.grasp_frame``: the "world" head reads the hand's yaw, the "hand" head (the turn
+    still to make) reads the images alone; both give the flow the world yaw and the turn,
+    consistent with each other; an unknown frame is refused."""
+    config, _, _, batch = tiny
+    preds = {}
+    for frame in ("world", "hand"):
+        cfg = config.copy_and_resolve_references()
+        cfg.model.grasp_head, cfg.model.grasp_frame = True, frame
+        validate_config(cfg)
+        model, params = build(cfg)
+
+        def head(h):
+            _, enc = model.apply({"params": params}, batch["images"], batch["tokens"],
+                                 batch["state"], None, (batch["cam_K"], batch["cam_pose"]),
+                                 True, jnp.full((8,), h, jnp.float32),
+                                 method=P.PosAPolicy.observation_tokens)
+            return np.asarray(enc["grasp_pred"])
+        preds[frame] = (head(0.3), head(-1.1))
+    assert not np.allclose(*preds["world"])
+    np.testing.assert_array_equal(*preds["hand"])
+    g = jnp.array([[0.4, 0.1, 0.03, np.cos(2 * 0.7), np.sin(2 * 0.7)]], jnp.float32)
+    turn = P.relative_grasp(g, jnp.array([0.2]))                 # 0.5 still to turn
+    np.testing.assert_allclose(P.relative_grasp(turn, -jnp.array([0.2])), g, atol=1e-6)
+    bad = config.copy_and_resolve_references()
+    bad.model.grasp_frame = "camera"
+    with pytest.raises(ValueError, match="grasp_frame='camera'; valid: 'world', 'hand'"):
+        validate_config(bad)
