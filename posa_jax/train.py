@@ -338,6 +338,7 @@ def main(argv=None):
     config_flags.DEFINE_config_file("config", None, "config file (configs/<name>.py)",
                                     lock_config=True)
     flags.DEFINE_string("workdir", None, "run directory (resumed when it holds checkpoints)")
+    flags.DEFINE_bool("verbose", False, "print the traceback of a refused run, not one line")
     flags.mark_flags_as_required(["config", "workdir"])
 
     def _main(_):
@@ -348,8 +349,16 @@ def main(argv=None):
             summary = train(flags.FLAGS.config, flags.FLAGS.workdir)
         except (ckpt_lib.WorkdirBusy, ckpt_lib.WorkdirUnwritable,
                 ckpt_lib.CheckpointUnreadable, rlds.DatasetReadError) as err:  # one line
+            if flags.FLAGS.verbose:
+                raise
             print(f"[train] {err}", file=sys.stderr)
             sys.exit(3)
+        except (ValueError, FileNotFoundError) as err:  # a refused config, path or dataset
+            if flags.FLAGS.verbose:
+                raise
+            print(f"[train] {type(err).__name__}: {err}\n[train] (--verbose shows the "
+                  "traceback)", file=sys.stderr)
+            sys.exit(2)
         print(json.dumps(summary, indent=2))
 
     app.run(_main, argv=argv)

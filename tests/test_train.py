@@ -280,6 +280,12 @@ def test_a_sim_image_size_unlike_the_model_is_refused(tmp_path, data_dir):
                                          "config.model.image_size=32"):
         train(cfg, str(tmp_path / "sim"), progress=False)
     assert not (tmp_path / "sim").exists()
+    out = run([sys.executable, "-m", "posa_jax.train", "--config",
+               str(ROOT / "configs/quickstart.py"), "--workdir", str(tmp_path / "sim"),
+               "--config.sim.image_size=64"])
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "config.sim.image_size=64 differs from config.model.image_size=48" in out.stderr
+    assert not (tmp_path / "sim").exists()
 
 
 def test_a_damaged_dataset_stops_the_run_naming_the_episode(tmp_path, data_dir):
