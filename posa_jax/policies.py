@@ -121,7 +121,7 @@ class LearnedPolicy:
         if self.oracle:
             inputs["grasp_pose"] = grasp
         if self.grasp_head:  # the TCP's yaw, read by the grasp head
-            inputs["hand_yaw"] = actions_lib.yaw_of_rot6d(obs["state"][..., 11:17])
+            inputs["hand_yaw"] = actions_lib.ee_reference(obs["state"])[1]
         if known is not None:
             known = self.codec.encode(known, obs["state"])
         acts, enc = policy_lib.sample_actions(self.model, params, inputs, rng, self.flow_steps,

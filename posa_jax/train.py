@@ -14,6 +14,7 @@ uninterrupted one. Scalars go to TensorBoard event files in ``<workdir>/tb`` (an
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -169,14 +170,9 @@ def train(config, workdir: str, progress: bool = True) -> dict:
     validate_config(config)
     if config.train.distributed:
         jax.distributed.initialize()
-    lock = ckpt_lib.WorkdirLock(workdir) if jax.process_index() == 0 else None
-    if lock is not None:
-        lock.acquire()
-    try:
+    with ckpt_lib.WorkdirLock(workdir) if jax.process_index() == 0 else \
+            contextlib.nullcontext():
         return _train(config, workdir, progress)
-    finally:
-        if lock is not None:
-            lock.release()
 
 
 def _train(config, workdir: str, progress: bool) -> dict:

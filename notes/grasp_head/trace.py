@@ -24,7 +24,7 @@ def act(params, pstate, st, t, rng):
     ps, a, info = base_act(params, pstate, st, t, rng)
     obs = policies.observe_batch(env, st)
     state = stats_lib.normalize(obs["state"], pol.stats, "state")
-    hand_yaw = actions_lib.yaw_of_rot6d(obs["state"][..., 11:17])
+    hand_yaw = actions_lib.ee_reference(obs["state"])[1]
     _, enc = pol.model.apply({"params": params}, obs["images"], pstate["tokens"], state, None,
                              (obs["cam_K"], obs["cam_pose"]), True, hand_yaw,
                              method=P.PosAPolicy.observation_tokens)

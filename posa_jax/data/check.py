@@ -24,13 +24,10 @@ def scan(dataset, progress: bool = False) -> list[dict]:
     bad = []
     for i in range(len(dataset)):
         try:
-            ep = dataset[i]
-            _ = [ep[k] for k in ("head_image", "wrist_image", "action", "state")]
+            dataset[i]                  # reads and decodes every step (``from_rlds``)
         except rlds.DatasetReadError as err:
-            cause = err.__cause__ or err
-            bad.append(dict(split=dataset.split, episode=i, file=dataset.shard_of(i),
-                            error=f"{type(cause).__name__}: "
-                                  f"{(str(cause).strip().splitlines() or [''])[0][:200]}"))
+            bad.append(dict(split=err.split, episode=err.episode, file=err.file,
+                            error=err.why))
         if progress and (i + 1) % 50 == 0:
             print(f"[check] {dataset.split}: {i + 1}/{len(dataset)} read, {len(bad)} bad",
                   file=sys.stderr)

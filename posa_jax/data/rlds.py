@@ -302,7 +302,13 @@ def dataset_path(data_dir: str, name: str = DEFAULT_NAME, version: str | None = 
 
 
 class DatasetReadError(RuntimeError):
-    """An episode of a written dataset cannot be read or decoded (the message names it)."""
+    """An episode of a written dataset cannot be read or decoded. The message names it and the
+    fix; ``split``, ``episode``, ``file`` and ``why`` (the reader's error, one line) say the
+    same for a report."""
+
+    def __init__(self, message: str, split: str, episode: int, file: str, why: str):
+        super().__init__(message)
+        self.split, self.episode, self.file, self.why = split, episode, file, why
 
 
 @dataclasses.dataclass
@@ -326,7 +332,10 @@ class EpisodeDataset:
         try:
             return from_rlds(self.source[int(i)])
         except Exception as err:  # array_record / TFDS decoding raise many kinds
-            raise DatasetReadError(self.read_error(int(i), err)) from err
+            why = (str(err).strip().splitlines() or [""])[0][:200]
+            why = f"{type(err).__name__}: {why}"
+            raise DatasetReadError(self.read_error(int(i), why), self.split, int(i),
+                                   self.shard_of(int(i)), why) from err
 
     def shard_of(self, i: int) -> str:
         """The file that holds episode i of this split ('?' if the metadata does not say)."""
@@ -338,10 +347,9 @@ class EpisodeDataset:
         except Exception:  # noqa: BLE001 (metadata of another TFDS version)
             return "?"
 
-    def read_error(self, i: int, err: BaseException) -> str:
-        why = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+    def read_error(self, i: int, why: str) -> str:
         return (f"cannot read episode {i} of split {self.split!r} of {self.path} (file "
-                f"{self.shard_of(i)}): {type(err).__name__}: {why}. List every bad episode with "
+                f"{self.shard_of(i)}): {why}. List every bad episode with "
                 f"`python -m posa_jax.data.check {os.path.dirname(os.path.dirname(self.path))}`, "
                 "then regenerate the dataset (data.generate with overwrite) or train with "
                 "--config.data.skip_bad_episodes=True")
@@ -356,23 +364,17 @@ class EpisodeDataset:
         return EpisodeSubset(self, [i for i in range(len(self)) if i not in bad])
 
 
-class EpisodeSubset(Sequence):
+class EpisodeSubset(_Subset):
     """Some episodes of an ``EpisodeDataset``, with the same attributes the loader reads."""
 
     def __init__(self, base: EpisodeDataset, indices: Sequence[int]):
-        self.base, self.indices = base, list(indices)
+        super().__init__(base, indices)
         self.path, self.split, self.info = base.path, base.split, base.info
-        self.episode_lengths = [base.episode_lengths[i] for i in self.indices]
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i):
-        return self.base[self.indices[i]]
+        self.episode_lengths = [base.episode_lengths[i] for i in self._indices]
 
     @property
     def stats(self) -> dict:
-        return self.base.stats
+        return self._base.stats
 
 
 def load_dataset(data_dir: str, name: str = DEFAULT_NAME, split: str = "train",

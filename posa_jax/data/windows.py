@@ -109,6 +109,8 @@ def prepare_episode(ep: Mapping[str, Any], stats: Mapping[str, Any],
         "state": stats_lib.normalize(state, stats, "state"),
         "ee_pos": ee_pos, "event": next_event_index(ep["gripper_closed"]),
         "grasp_pose": grasp_pose(ee_pos, action, ep["gripper_closed"]),
+        "hand_yaw": actions_lib.ee_reference(np.asarray(state, np.float64))[1].astype(
+            np.float32),
         "cam_K": np.asarray(ep["cam_K"], np.float32),
         "cam_pose": np.asarray(ep["cam_pose"], np.float32),
         "tokens": tokens[0].astype(np.int32)}
@@ -133,8 +135,7 @@ def window_at(prep: Mapping[str, Any], t: int, chunk: int = CHUNK) -> dict[str, 
         "task_point": prep["ee_pos"][event] if valid else np.zeros((3,), np.float32),
         "task_valid": np.bool_(valid),
         "grasp_pose": prep["grasp_pose"],
-        "hand_yaw": np.float32(actions_lib.yaw_of_rot6d(
-            np.asarray(prep["state_raw"][t, 11:17], np.float64))),
+        "hand_yaw": prep["hand_yaw"][t],
         "cam_K": prep["cam_K"][t],
         "cam_pose": prep["cam_pose"][t]}
 

@@ -73,8 +73,9 @@ class GraspHead(nn.Module):
 
 def grasp_errors(pred: jnp.ndarray, target: jnp.ndarray, center, scale) -> dict:
     """pred [B, 5] (the head's output), target [B, 5] (the grasp point in metres, then the
-    cos and sin of twice a yaw) -> dict(loss, point_cm, yaw_deg): the loss is the mean squared error in the head's
-    units; the point error in cm and the yaw error in degrees are means over the batch."""
+    cos and sin of twice a yaw) -> dict(loss, point_cm, yaw_deg): the loss is the mean squared
+    error in the head's units; the point error in cm and the yaw error in degrees are means
+    over the batch."""
     center, scale = jnp.asarray(center), jnp.asarray(scale)
     t = jnp.concatenate([(target[:, :3] - center) / scale, target[:, 3:]], -1)
     loss = jnp.mean(jnp.sum((pred - t) ** 2, -1))

@@ -32,11 +32,10 @@ supervised maps), behind a stop-gradient so that only the anchor loss shapes the
 z = 3 cm and the two cameras' triangulation (``lift_keypoints``, from the calibrated K and pose
 the anchor targets are projected with).
 ``oracle`` (a diagnostic, privileged) adds the target's true grasp point and yaw as a token: the same
-policy and recipe with perception solved. ``grasp_head`` predicts the grasp point and the yaw
-still to turn from the features under the task map (``models.grasp``), supervised by the demo's
-grasp
-(``loss.grasp_weight``), and gives its prediction to the flow as one more token, behind a
-stop-gradient.
+policy and recipe with perception solved. ``grasp_head`` predicts that grasp from the
+features under the task map (``models.grasp``), supervised by the demo's grasp
+(``loss.grasp_weight``), and gives its prediction, with the turn the hand still has to make, to
+the flow as one more token, behind a stop-gradient.
 
 Gates (``config.model.refine_gate``): "soft" (the paper's F_ref = M * F_DINO) and two hard
 ones, an experiment of ours, not the paper's: "hard" F_ref = 1[M > refine_threshold] * F_DINO and
@@ -354,19 +353,16 @@ class PosAPolicy(nn.Module):
         k1, k2 = jax.random.split(self.make_rng("dropout"))
         point = g[:, :3] + sp * jax.random.normal(k1, g[:, :3].shape) / jnp.asarray(
             ORACLE_SCALE)
-        turn = 2.0 * sy * jax.random.normal(k2, g[:, :1].shape)   # the code is of 2 yaw
-        c, s = jnp.cos(turn), jnp.sin(turn)
-        yaw = jnp.concatenate([g[:, 3:4] * c - g[:, 4:5] * s, g[:, 3:4] * s + g[:, 4:5] * c], -1)
-        return jnp.concatenate([point, yaw], -1)
+        turned = relative_grasp(g, -sy * jax.random.normal(k2, g[:, 0].shape))  # yaw + noise
+        return jnp.concatenate([point, turned[:, 3:]], -1)
 
     def _grasp(self, enc, hand_yaw):
         """The grasp head on the CLIP and DINOv2 tokens pooled by the task map, the maps'
         moments and the hand's yaw [B] -> the world grasp [B, 5]."""
-        p = jax.nn.softmax(jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(
-            jnp.float32), axis=-1)                                               # [B, C, N]
+        logits = jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(jnp.float32)
+        p = jax.nn.softmax(logits, axis=-1)                                      # [B, C, N]
         xs, ys = patch_centres(self.clip_grid)
-        peak = jax.nn.sigmoid(jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(
-            jnp.float32).max(-1))
+        peak = jax.nn.sigmoid(logits.max(-1))
         mom = map_moments(p, xs, ys)
         b = p.shape[0]
         if "keypoint_points" in enc:  # the lifted points (K-consistent under shifted crops)
