@@ -86,6 +86,8 @@ def base_config() -> ml_collections.ConfigDict:
     m.grasp_hidden = 128           # ... its MLP width (posa_jax.models.grasp)
     m.grasp_frame = "world"        # ... "world": the grasp yaw (reads the hand's yaw too);
     #                                "hand": the turn still to make, from the images alone
+    m.grasp_teacher = False        # ... True: in training the flow reads the demo's grasp (with
+    #                                the noise below) in place of the head's, as the oracle does
     m.grasp_noise_m = 0.0          # ... training noise on the point the flow reads (metres)
     m.grasp_noise_rad = 0.0        # ... and on its yaw (radians)
     m.tokenizer = "byte"           # "byte" (ByteTokenizer) or "clip" (pretrained.clip folder)

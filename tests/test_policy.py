@@ -423,3 +423,32 @@ def test_grasp_frames(tiny):
     bad.model.grasp_frame = "camera"
     with pytest.raises(ValueError, match="grasp_frame='camera'; valid: 'world', 'hand'"):
         validate_config(bad)
+
+
+def test_grasp_teacher_feeds_the_demo_grasp_in_training_only(tiny):
+    """``model.grasp_teacher``: in training (deterministic=False) the flow's grasp token is
+    the demo's grasp, whatever the head says; at inference it is the head's prediction."""
+    config, _, _, batch = tiny
+    for frame in ("world", "hand"):
+        cfg = config.copy_and_resolve_references()
+        cfg.model.grasp_head, cfg.model.grasp_frame, cfg.model.grasp_teacher = True, frame, True
+        validate_config(cfg)
+        model, params = build(cfg)
+        g1 = jnp.tile(jnp.array([[0.4, 0.1, 0.03, np.cos(1.4), np.sin(1.4)]], jnp.float32),
+                      (8, 1))
+        g2 = g1.at[:, 0].add(0.05)
+
+        def token(g, deterministic):
+            obs, _ = model.apply({"params": params}, batch["images"], batch["tokens"],
+                                 batch["state"], g, (batch["cam_K"], batch["cam_pose"]),
+                                 deterministic, jnp.full((8,), 0.3, jnp.float32),
+                                 method=P.PosAPolicy.observation_tokens,
+                                 rngs={"dropout": jax.random.PRNGKey(0)})
+            return np.asarray(obs[:, -1])
+        assert not np.allclose(token(g1, False), token(g2, False))   # the demo's grasp
+        np.testing.assert_array_equal(token(g1, True), token(g2, True))  # the head's
+    with pytest.raises(ValueError, match="grasp_teacher=True trains on the demo's grasp"):
+        model.apply({"params": params}, batch["images"], batch["tokens"], batch["state"], None,
+                    (batch["cam_K"], batch["cam_pose"]), False, jnp.zeros((8,), jnp.float32),
+                    method=P.PosAPolicy.observation_tokens,
+                    rngs={"dropout": jax.random.PRNGKey(0)})

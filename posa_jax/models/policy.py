@@ -330,11 +330,22 @@ class PosAPolicy(nn.Module):
                                  "top-down yaw (the loader and LearnedPolicy provide it)")
             hand_yaw = hand_yaw.astype(jnp.float32)
             enc["grasp_pred"] = self._grasp(enc, hand_yaw)
+            hand_frame = m.get("grasp_frame", "world") == "hand"
             g = jax.lax.stop_gradient(enc["grasp_pred"])
+            if not deterministic and m.get("grasp_teacher", False):
+                # teacher forcing: in training the flow reads the demo's own grasp (in the
+                # head's frame, with the noise below), at inference the head's prediction
+                if grasp_pose is None:
+                    raise ValueError("config.model.grasp_teacher=True trains on the demo's "
+                                     "grasp: the batch needs 'grasp_pose' [B, 5]")
+                g = grasp_pose.astype(jnp.float32)
+                g = relative_grasp(g, hand_yaw) if hand_frame else g
+                g = jnp.concatenate([(g[:, :3] - jnp.asarray(ORACLE_CENTER))
+                                     / jnp.asarray(ORACLE_SCALE), g[:, 3:]], -1)
             if not deterministic:
                 g = self._grasp_noise(g)
             # the flow reads the world grasp and the turn still to make (both from the head)
-            if m.get("grasp_frame", "world") == "hand":   # the head gives the turn
+            if hand_frame:   # the head gives the turn
                 g = jnp.concatenate([relative_grasp(g, -hand_yaw), g[:, 3:]], -1)
             else:
                 g = jnp.concatenate([g, relative_grasp(g, hand_yaw)[:, 3:]], -1)
