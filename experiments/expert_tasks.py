@@ -5,7 +5,7 @@
     python experiments/expert_tasks.py --scenes 24 --tasks place_side,carrot_plate
 
 Scenes cycle over every instruction combination of a task (held-out ones included), with the
-tasks' evaluation seeds (``posa_jax.task_eval.task_seeds``). Targets (the issue's): overall
+tasks' evaluation seeds (``posa_jax.sim.task_trials.task_seeds``). Targets (the issue's): overall
 expert success >= 85% on box_long and >= 90% on each spatial task. Writes
 experiments/results/expert_tasks.json (numbers, the stage table, device, versions, seconds).
 """
@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 
 from posa_jax import task_eval  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.sim import defaults, tasks  # noqa: E402
+from posa_jax.sim import defaults, task_trials, tasks  # noqa: E402
 from posa_jax.sim.task_env import TaskEnv  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "expert_tasks.json")
@@ -38,8 +38,8 @@ def run_task(task: str, scenes: int, batch: int) -> dict:
     cfg.render = False  # the expert reads state, not images
     env = TaskEnv(cfg, task)
     steps = int(env.cfg.episode_length)
-    trials = task_eval.make_trials(env, scenes, split="all")
-    fn = jax.jit(task_eval.expert_rollout(env, steps))
+    trials = task_trials.make_trials(env, scenes, split="all")
+    fn = jax.jit(task_trials.expert_rollout(env, steps))
     parts, t0, first = [], time.time(), None
     for start in range(0, scenes, batch):
         idx = np.arange(start, start + batch) % scenes  # fixed batch: one compile

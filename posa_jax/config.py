@@ -85,7 +85,9 @@ def base_config() -> ml_collections.ConfigDict:
     m.grasp_head = False           # the oracle's grasp predicted from the task map's features
     m.grasp_hidden = 128           # ... its MLP width (posa_jax.models.grasp)
     m.grasp_frame = "world"        # ... "world": the grasp yaw (reads the hand's yaw too);
-    #                                "hand": the turn still to make, from the images alone
+    #                                "hand": the turn still to make, from the images alone;
+    #                                "scene": the grasp yaw from the images alone
+    m.grasp_cameras = ()           # ... the cameras it reads, by index (empty: all of them)
     m.grasp_teacher = False        # ... True: in training the flow reads the demo's grasp (with
     #                                the noise below) in place of the head's, as the oracle does
     m.grasp_noise_m = 0.0          # ... training noise on the point the flow reads (metres)
@@ -276,8 +278,13 @@ def validate_config(cfg: ml_collections.ConfigDict,
         raise ValueError(f"config.sim.image_size={cfg.sim.image_size} differs from "
                          f"config.model.image_size={m.image_size}: the policy would be judged on "
                          "images of another size than it sees; set both to the same value")
-    if m.get("grasp_frame", "world") not in ("world", "hand"):
-        raise ValueError(f"config.model.grasp_frame={m.grasp_frame!r}; valid: 'world', 'hand'")
+    if m.get("grasp_frame", "world") not in ("world", "hand", "scene"):
+        raise ValueError(f"config.model.grasp_frame={m.grasp_frame!r}; valid: 'world', "
+                         "'hand', 'scene'")
+    cams = tuple(m.get("grasp_cameras", ()))
+    if any(not 0 <= int(i) < int(m.num_cameras) for i in cams) or len(set(cams)) != len(cams):
+        raise ValueError(f"config.model.grasp_cameras={cams}: distinct camera indices in "
+                         f"[0, {m.num_cameras}) (0 is the head camera), or () for all")
     if m.get("grasp_head", False) and cfg.loss.get("grasp_weight", 1.0) <= 0:
         raise ValueError("config.model.grasp_head=True needs config.loss.grasp_weight > 0 "
                          "(the head learns only from that loss)")

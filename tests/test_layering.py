@@ -30,3 +30,17 @@ def test_the_config_schema_names_the_sim_conditions():
     from posa_jax.sim import scene
     assert config.CONDITIONS == scene.CONDITIONS
     assert config.eval_defaults().conditions == ",".join(scene.CONDITIONS)
+
+
+ABOVE_DATA = ("posa_jax.models", "posa_jax.policies", "posa_jax.training", "posa_jax.train",
+              "posa_jax.evaluate", "posa_jax.task_eval", "posa_jax.recovery",
+              "posa_jax.quickstart", "experiments", "notes")
+
+
+def test_the_sim_and_the_data_import_nothing_above_them():
+    """sim -> data -> model/training -> evaluation -> experiments: posa_jax.sim imports no
+    posa_jax.data, and neither imports the model, the training or the evaluation."""
+    for layer, banned in (("sim", ABOVE_DATA + ("posa_jax.data",)), ("data", ABOVE_DATA)):
+        for path in sorted((ROOT / "posa_jax" / layer).glob("*.py")):
+            bad = {m for m in imported_modules(path) if m.startswith(banned)}
+            assert not bad, f"posa_jax/{layer}/{path.name} imports {sorted(bad)}"

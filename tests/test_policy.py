@@ -395,10 +395,18 @@ def test_grasp_head_predicts_the_grasp_and_feeds_the_flow(tiny):
     np.testing.assert_allclose(rel[0, :3], t[0, :3])
 
 
+def _with_head(config):
+    cfg = config.copy_and_resolve_references()
+    cfg.model.grasp_head = True
+    return cfg
+
+
 def test_grasp_frames(tiny):
     """``model.grasp_frame``: the "world" head reads the hand's yaw, the "hand" head (the turn
     still to make) reads the images alone; both give the flow the world yaw and the turn,
-    consistent with each other; an unknown frame is refused."""
+    consistent with each other; "scene" (the world yaw from the images alone) with
+    ``grasp_cameras=(0,)`` pools the head camera's features only; unknown frames and camera
+    indices are refused."""
     config, _, _, batch = tiny
     preds = {}
     for frame in ("world", "hand"):
@@ -416,12 +424,33 @@ def test_grasp_frames(tiny):
         preds[frame] = (head(0.3), head(-1.1))
     assert not np.allclose(*preds["world"])
     np.testing.assert_array_equal(*preds["hand"])
+    # "scene" with grasp_cameras=(0,): the head camera's features, not the hand's yaw
+    cfg = config.copy_and_resolve_references()
+    cfg.model.grasp_head, cfg.model.grasp_frame, cfg.model.grasp_cameras = True, "scene", (0,)
+    validate_config(cfg)
+    model, params = build(cfg)
+    one_cam = params["grasp_head"]["LayerNorm_0"]["scale"].shape[0]
+    _, both = build(_with_head(config))
+    assert one_cam < both["grasp_head"]["LayerNorm_0"]["scale"].shape[0]   # reads fewer features
+
+    def scene_head(images, h):
+        _, enc = model.apply({"params": params}, images, batch["tokens"], batch["state"], None,
+                             (batch["cam_K"], batch["cam_pose"]), True,
+                             jnp.full((8,), h, jnp.float32),
+                             method=P.PosAPolicy.observation_tokens)
+        return np.asarray(enc["grasp_pred"])
+    np.testing.assert_array_equal(scene_head(batch["images"], 0.3),
+                                  scene_head(batch["images"], -1.1))
     g = jnp.array([[0.4, 0.1, 0.03, np.cos(2 * 0.7), np.sin(2 * 0.7)]], jnp.float32)
     turn = P.relative_grasp(g, jnp.array([0.2]))                 # 0.5 still to turn
     np.testing.assert_allclose(P.relative_grasp(turn, -jnp.array([0.2])), g, atol=1e-6)
     bad = config.copy_and_resolve_references()
+    bad.model.grasp_cameras = (2,)
+    with pytest.raises(ValueError, match=r"grasp_cameras=\(2,\): distinct camera indices"):
+        validate_config(bad)
+    bad = config.copy_and_resolve_references()
     bad.model.grasp_frame = "camera"
-    with pytest.raises(ValueError, match="grasp_frame='camera'; valid: 'world', 'hand'"):
+    with pytest.raises(ValueError, match="grasp_frame='camera'; valid: 'world', "):
         validate_config(bad)
 
 

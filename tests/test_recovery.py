@@ -1,4 +1,4 @@
-"""posa_jax.data.recovery: the branch rule, the expert's takeover and the augmented dataset.
+"""posa_jax.recovery: the branch rule, the expert's takeover and the augmented dataset.
 
 The "policy" is scripted so that each branch and takeover happens on purpose, in MJX (no
 rendering): env 0 is the expert aiming 2.5 cm above the grasp point (the pads pinch the bread's
@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from posa_jax.data import recovery, rlds
+from posa_jax import recovery
+from posa_jax.data import rlds
 from posa_jax.sim import assets, defaults, env as env_lib, expert as expert_lib
 
 TURN, RAISE = 0.35, 0.025

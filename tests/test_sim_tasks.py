@@ -9,7 +9,7 @@ import pytest
 
 from posa_jax import anchors, task_eval
 from posa_jax.data import windows
-from posa_jax.sim import assets, defaults, expert_multi, objects, tasks
+from posa_jax.sim import assets, defaults, expert_multi, objects, task_trials, tasks
 from posa_jax.sim.task_env import TaskEnv
 
 
@@ -148,8 +148,8 @@ def box_rollout():
     cfg = defaults.sim_config()
     cfg.render, cfg.num_slots = False, 3  # the object, the box and its lid: no parked slots
     env = TaskEnv(cfg, "box_long")
-    trials = task_eval.make_trials(env, 2, split="all")
-    fn = jax.jit(task_eval.expert_rollout(env, int(env.cfg.episode_length)))
+    trials = task_trials.make_trials(env, 2, split="all")
+    fn = jax.jit(task_trials.expert_rollout(env, int(env.cfg.episode_length)))
     traj = jax.device_get(fn(*trials.args))
     return env, trials, traj
 

@@ -5,7 +5,7 @@
 
 ``posa_jax.data.generate`` dispatches here when ``config.generate.task`` names a task. Episodes
 cycle over the task's training combinations (held-out instructions never appear), with the
-task's training seeds (``posa_jax.task_eval.task_seeds``); the scripted plan expert runs in
+task's training seeds (``posa_jax.sim.task_trials.task_seeds``); the scripted plan expert runs in
 batches of ``batch_size``; failed demos are dropped; kept ones are cut at success and have
 the grasp demos' keys (``generate.episode_from_rollout``; ``episode_metadata`` {object,
 condition = the task's name, seed, grid_cell = -1}: the RLDS schema's keys, side and end are in
@@ -21,8 +21,8 @@ import time
 import jax
 import numpy as np
 
-from posa_jax import task_eval
 from posa_jax.data import generate as gen
+from posa_jax.sim import task_trials
 from posa_jax.sim.task_env import TaskEnv
 
 
@@ -32,10 +32,10 @@ def generate_task(config, task: str, progress: bool = True) -> tuple[list[dict],
     sc, gc = config.sim, config.generate
     env = TaskEnv(sc, task)
     n = int(gc.num_episodes) if int(gc.num_episodes) > 0 else 200
-    trials = task_eval.make_trials(env, n, split="train", seed_split="train",
+    trials = task_trials.make_trials(env, n, split="train", seed_split="train",
                                    first=int(gc.get("first_seed", 0)))
     B = int(gc.batch_size)
-    fn = jax.jit(task_eval.expert_rollout(env, int(env.cfg.episode_length), with_obs=True))
+    fn = jax.jit(task_trials.expert_rollout(env, int(env.cfg.episode_length), with_obs=True))
     episodes, steps, t0 = [], 0, time.time()
     bar = tqdm(total=n, desc=f"{task} demos", disable=not progress)
     for start in range(0, n, B):

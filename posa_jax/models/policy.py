@@ -371,27 +371,31 @@ class PosAPolicy(nn.Module):
         """The grasp head on the CLIP and DINOv2 tokens pooled by the task map, the maps'
         moments and the hand's yaw [B] -> the world grasp [B, 5]."""
         logits = jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(jnp.float32)
+        c_all = logits.shape[1]
+        sel = list(self.config.model.get("grasp_cameras", ())) or list(range(c_all))
+        logits = logits[:, sel]                             # the cameras the head reads
         p = jax.nn.softmax(logits, axis=-1)                                      # [B, C, N]
         xs, ys = patch_centres(self.clip_grid)
         peak = jax.nn.sigmoid(logits.max(-1))
         mom = map_moments(p, xs, ys)
         b = p.shape[0]
         if "keypoint_points" in enc:  # the lifted points (K-consistent under shifted crops)
-            where = jax.lax.stop_gradient(enc["keypoint_points"][:, 0]).reshape(b, -1)
+            where = jax.lax.stop_gradient(enc["keypoint_points"][:, 0])  # [B, C+1, 3]
+            where = where[:, sel + [c_all]].reshape(b, -1)     # theirs and the triangulated
             mom = mom[..., 2:]
         else:
             where = jnp.zeros((b, 0), jnp.float32)
         moments = jnp.concatenate([mom, peak[..., None]], -1).reshape(b, -1)
         moments = jnp.concatenate([moments, where], -1)
-        pooled = [pool(p, enc["clip_patches"])]
+        pooled = [pool(p, enc["clip_patches"][:, sel])]
         if self.config.model.vision_backbone == "dino":
             pd = resize_maps(p, self.clip_grid, self.visual_grid)
             pd = pd / jnp.maximum(pd.sum(-1, keepdims=True), 1e-6)
-            pooled.append(pool(pd, enc["visual_patches"]))
+            pooled.append(pool(pd, enc["visual_patches"][:, sel]))
         pooled = jnp.concatenate([x.astype(jnp.float32) for x in pooled], -1)
         hand = jnp.stack([jnp.cos(2 * hand_yaw), jnp.sin(2 * hand_yaw)], -1)
-        if self.config.model.get("grasp_frame", "world") == "hand":
-            hand = jnp.zeros_like(hand)   # the turn is read off the images alone
+        if self.config.model.get("grasp_frame", "world") in ("hand", "scene"):
+            hand = jnp.zeros_like(hand)   # read off the images alone
         return self.grasp_head(pooled, moments, hand)
 
     def velocity(self, x_tau, tau, obs_tokens, deterministic: bool = True, memory=None):

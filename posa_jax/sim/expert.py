@@ -220,7 +220,7 @@ def make_rollout_from(env: GraspEnv, expert: Expert, num_steps: int, with_obs: b
     """The expert taking over given env states: fn(states [B], expert_keys [B,2], phase=None
     [B] int32) -> (final EnvState, traj) as ``make_rollout``. ``phase`` overrides the phase
     ``Expert.init`` starts in (APPROACH); e.g. LIFT for a hand already closed on the object
-    (``posa_jax.data.recovery``)."""
+    (``posa_jax.recovery``)."""
     def one_step(carry, _):
         st, est = carry
         obs = jax.vmap(env.observe)(st) if with_obs else {}

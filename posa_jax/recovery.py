@@ -1,6 +1,6 @@
 """Recovery demos: the scripted expert taking over from states a learned policy reaches.
 
-    python -m posa_jax.data.recovery --checkpoint runs/overfit --data-dir runs/data \\
+    python -m posa_jax.recovery --checkpoint runs/overfit --data-dir runs/data \\
         --draws 2 --out-name posa_sim_grasp_recovery
 
 The demos show only the expert's own states: it aligns its yaw before it descends and never
