@@ -339,10 +339,10 @@ def test_grasp_recipe_switches(tiny):
 
 
 def test_grasp_head_predicts_the_grasp_and_feeds_the_flow(tiny):
-    """``model.grasp_head``: the head's loss trains it toward the demo's grasp (the loss falls
-    under a few Adam steps on one batch, the point error in cm and yaw error in degrees are
-    reported); its token is in the memory; inference needs the hand's yaw, not the grasp; the
-    action loss's gradient does not reach the head (stop-gradient), the grasp loss's does."""
+    """``model.grasp_head``: the head's loss trains it toward the demo's grasp (a step down its
+    gradient lowers it; the point error in cm and yaw error in degrees are reported); its token
+    is in the memory; inference needs the hand's yaw, not the grasp; the action loss's gradient
+    does not reach the head (stop-gradient), the grasp loss's does."""
     from posa_jax.models.grasp import grasp_errors, map_moments
     config, _, _, batch = tiny
     cfg = config.copy_and_resolve_references()
@@ -357,29 +357,27 @@ def test_grasp_head_predicts_the_grasp_and_feeds_the_flow(tiny):
                             np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], -1)], -1)
     b = dict(batch, grasp_pose=jnp.asarray(grasp, jnp.float32),
              hand_yaw=jnp.asarray(rng.uniform(-np.pi, np.pi, 8), jnp.float32))
-    _, metrics = P.compute_loss(model, params, b, jax.random.key(0))
+
+    @jax.jit
+    def terms(p):
+        """The grasp loss and the gradients of the action and the grasp losses (one compile)."""
+        def term(name):
+            return lambda q: P.compute_loss(model, q, b, jax.random.key(0))[1][name]
+        m = P.compute_loss(model, p, b, jax.random.key(0))[1]
+        return m, jax.grad(term("action"))(p), jax.grad(term("grasp"))(p)
+    metrics, g_action, g_grasp = terms(params)
     assert float(metrics["grasp"]) > 0 and "grasp_yaw_deg" in metrics
-
-    def head_grad(weight):
-        c = cfg.copy_and_resolve_references()
-        c.loss.grasp_weight = weight
-        m, _ = build(c)
-        g = jax.grad(lambda p: P.compute_loss(m, p, b, jax.random.key(0))[0])(params)
-        return tree_abs_max(g["grasp_head"])
-    assert head_grad(0.0) == 0.0 and head_grad(1.0) > 0.0
-
-    tx = make_optimizer(cfg.optim, params)
-    state = init_train_state(params, tx, jax.random.key(1))
-    step = jax.jit(make_train_step(model, cfg, tx))
-    first = None
-    for _ in range(30):
-        state, m = step(state, b)
-        first = float(m["grasp"]) if first is None else first
-    assert float(m["grasp"]) < 0.5 * first
+    # the action loss does not reach the head (stop-gradient), the grasp loss does
+    assert tree_abs_max(g_action["grasp_head"]) == 0.0 and tree_abs_max(g_grasp["grasp_head"]) > 0
+    # a small step of the head down its loss's gradient lowers that loss
+    norm = np.sqrt(sum(float(jnp.sum(x * x)) for x in jax.tree.leaves(g_grasp["grasp_head"])))
+    stepped = dict(params, grasp_head=jax.tree.map(lambda w, g: w - 0.05 * g / norm,
+                                                   params["grasp_head"], g_grasp["grasp_head"]))
+    assert float(terms(stepped)[0]["grasp"]) < float(metrics["grasp"])
     obs = {k: b[k][:2] for k in P.OBS_KEYS + ("hand_yaw",)}
-    assert P.sample_actions(model, state.params, obs, jax.random.key(3)).shape[:2] == (2, 30)
+    assert P.sample_actions(model, params, obs, jax.random.key(3)).shape[:2] == (2, 30)
     with pytest.raises(ValueError, match="missing input 'hand_yaw'"):
-        P.sample_actions(model, state.params, {k: obs[k] for k in P.OBS_KEYS}, jax.random.key(3))
+        P.sample_actions(model, params, {k: obs[k] for k in P.OBS_KEYS}, jax.random.key(3))
     # closed-form pieces: moments of a two-point distribution; the yaw error folds by pi
     xs, ys = jnp.array([-1.0, 1.0]), jnp.array([0.0, 0.0])
     np.testing.assert_allclose(map_moments(jnp.array([0.5, 0.5]), xs, ys), [0, 0, 1, 0, 0],

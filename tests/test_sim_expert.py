@@ -186,13 +186,13 @@ def test_dart_yaw_noise_perturbs_the_hand_not_the_labels(env):
     cells = jnp.asarray([(5 * i) % sc.NUM_CELLS for i in range(8)])
     scenes = jax.vmap(lambda k, t, c: sc.sample(k, prior, t, c))(keys, targets, cells)
     roll = jax.jit(expert_lib.make_rollout(env, expert_lib.Expert(env, yaw_noise=0.35),
-                                           int(env.cfg.episode_length), with_obs=True))
+                                           int(env.cfg.episode_length), with_obs=False))
     k1 = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
     k2 = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
     st, traj = roll(k1, k2, scenes)
     traj = jax.tree_util.tree_map(np.asarray, traj)
     commanded = actions_lib.yaw_of_rot6d(traj["action"][..., 3:9].astype(np.float64))
-    hand = actions_lib.yaw_of_rot6d(traj["obs"]["state"][..., 11:17].astype(np.float64))
+    hand = actions_lib.yaw_of_rot6d(traj["state"][..., 11:17].astype(np.float64))
     before_close = (traj["action"][..., 16] < 0.5) & ~traj["done"]
     gap = np.abs(actions_lib.wrap_angle(2 * (commanded - hand))) / 2
     assert np.degrees(gap[before_close].max()) > 10.0

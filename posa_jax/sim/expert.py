@@ -203,7 +203,8 @@ class Expert:
 def make_rollout(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool = True):
     """Batched expert rollout: fn(env_keys [B,2], expert_keys [B,2], scenes [B]) ->
     (final EnvState, traj dict of [T, B, ...]: obs (if with_obs), action, success, done,
-    failed, phase, obj_pos [T,B,S,3]).
+    failed, phase, obj_pos [T,B,S,3], state [T,B,17] (the robot state the action was computed
+    from, as obs' state, also without the cameras)).
 
     One lax.scan over steps, vmap over envs; jit the result. Recorded obs at step t are the
     observation the action at step t was computed from.
@@ -228,7 +229,8 @@ def make_rollout_from(env: GraspEnv, expert: Expert, num_steps: int, with_obs: b
         nst = jax.vmap(env.step)(st, act)
         rec = dict(obs=obs, action=act, success=nst.success, done=st.done,
                    failed=nst.failed, phase=est.phase,
-                   obj_pos=nst.data.xpos[:, env.ids.obj_body])
+                   obj_pos=nst.data.xpos[:, env.ids.obj_body],
+                   state=jax.vmap(lambda s: env.proprio(s.data)[0])(st))
         return (nst, est), rec
 
     def rollout(states, expert_keys, phase=None):
