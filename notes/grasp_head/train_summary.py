@@ -7,7 +7,8 @@ run, out = sys.argv[1], sys.argv[2]
 cfg = json.load(open(f"{run}/config.json"))
 m, t, lo = cfg["model"], cfg["train"], cfg["loss"]
 keys = ["action_mode", "keypoints", "keypoints_3d", "position_code", "oracle", "oracle_yaw",
-        "grasp_head", "grasp_noise_m", "grasp_noise_rad"]
+        "grasp_head", "grasp_frame", "grasp_cameras", "grasp_teacher", "grasp_noise_m",
+        "grasp_noise_rad"]
 sw = {k: m.get(k) for k in keys}
 sw.update(adaln=m["flow"].get("adaln"), keypoint_weight=lo.get("keypoint_weight"),
           grasp_weight=lo.get("grasp_weight"), shift_pixels=t.get("shift_pixels"),
