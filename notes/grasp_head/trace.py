@@ -6,7 +6,8 @@ Basic held-out scenes of bread and carrot (the evaluation's seeds). For steps 0,
 20, 5 and 0 steps before the first close, one column each: the head's point error (cm), its
 predicted turn against the true turn still to make (degrees, folded to [-90, 90)), and the
 TCP's distance to the grasp point (cm). The head gives [point, cos 2y, sin 2y] in the world;
-its turn is that yaw minus the hand's.
+its turn is that yaw minus the hand's; with ``model.grasp_frame="hand"`` the head gives the turn
+itself.
 """
 import sys, numpy as np, jax, jax.numpy as jnp
 from posa_jax import actions as actions_lib, evaluate as E, policies
@@ -42,12 +43,14 @@ gpp = np.asarray(traj["gp_pred"]); gpt = np.asarray(traj["gp_true"])
 yt, yh = np.asarray(traj["yaw_true"]), np.asarray(traj["yaw_hand"])
 pt = gpp[..., :3] * np.array(P.ORACLE_SCALE) + np.array(P.ORACLE_CENTER)
 def fold(a): return (a + np.pi / 2) % np.pi - np.pi / 2
+hand_frame = config.model.get("grasp_frame", "world") == "hand"
 for b in range(len(names)):
     closed = np.flatnonzero(grip[:, b] > 0.5); c = int(closed[0]) if closed.size else len(grip) - 1
     rows = []
     for t in (0, 20, 40, max(c - 20, 0), max(c - 5, 0), c):
         perr = 100 * np.linalg.norm(pt[t, b] - gpt[t, b])
-        pred_turn = np.degrees(fold(0.5 * np.arctan2(gpp[t, b, 4], gpp[t, b, 3]) - yh[t, b]))
+        pred = 0.5 * np.arctan2(gpp[t, b, 4], gpp[t, b, 3])
+        pred_turn = np.degrees(fold(pred if hand_frame else pred - yh[t, b]))
         true_turn = np.degrees(fold(yt[t, b] - yh[t, b]))
         tcp_err = 100 * np.linalg.norm(ee[t, b] - gpt[t, b])
         rows.append(f"t{t:3d}: head {perr:4.1f}cm turn {pred_turn:6.1f}/{true_turn:6.1f} tcp {tcp_err:4.1f}")
