@@ -448,7 +448,7 @@ def test_grasp_frames(tiny):
         validate_config(bad)
     bad = config.copy_and_resolve_references()
     bad.model.grasp_frame = "camera"
-    with pytest.raises(ValueError, match="grasp_frame='camera'; valid: 'world', "):
+    with pytest.raises(ValueError, match="grasp_frame='camera'; valid: 'world', 'hand', 'scene'"):
         validate_config(bad)
 
 

@@ -320,9 +320,8 @@ class PosAPolicy(nn.Module):
                 raise ValueError("config.model.oracle=True needs the privileged 'grasp_pose' "
                                  "[B, 5] input (the target's grasp point in metres, then "
                                  "cos and sin of twice its grasp yaw)")
-            g = grasp_pose.astype(jnp.float32)
-            g = jnp.concatenate([(g[:, :3] - jnp.asarray(ORACLE_CENTER)) / jnp.asarray(
-                ORACLE_SCALE), g[:, 3:] * float(m.get("oracle_yaw", True))], -1)
+            g = grasp_units(grasp_pose.astype(jnp.float32))
+            g = jnp.concatenate([g[:, :3], g[:, 3:] * float(m.get("oracle_yaw", True))], -1)
             parts.append(self.oracle_proj(g)[:, None].astype(vis.dtype))
         if m.get("grasp_head", False):
             if hand_yaw is None:
@@ -339,9 +338,7 @@ class PosAPolicy(nn.Module):
                     raise ValueError("config.model.grasp_teacher=True trains on the demo's "
                                      "grasp: the batch needs 'grasp_pose' [B, 5]")
                 g = grasp_pose.astype(jnp.float32)
-                g = relative_grasp(g, hand_yaw) if hand_frame else g
-                g = jnp.concatenate([(g[:, :3] - jnp.asarray(ORACLE_CENTER))
-                                     / jnp.asarray(ORACLE_SCALE), g[:, 3:]], -1)
+                g = grasp_units(relative_grasp(g, hand_yaw) if hand_frame else g)
             if not deterministic:
                 g = self._grasp_noise(g)
             # the flow reads the world grasp and the turn still to make (both from the head)
@@ -523,6 +520,13 @@ def required_keys(config, keys) -> tuple[str, ...]:
             "hand_yaw": m.get("grasp_head", False)}
     keys = tuple(k for k in keys if keep.get(k, True))
     return keys + tuple(k for k in extra if k not in keys)
+
+
+def grasp_units(grasp_pose: jnp.ndarray) -> jnp.ndarray:
+    """A grasp [B, 5] with its point in metres -> the same with the point centred and scaled by
+    ORACLE_CENTER / ORACLE_SCALE: the units of the oracle's token and of the head's output."""
+    return jnp.concatenate([(grasp_pose[:, :3] - jnp.asarray(ORACLE_CENTER))
+                            / jnp.asarray(ORACLE_SCALE), grasp_pose[:, 3:]], -1)
 
 
 def relative_grasp(grasp_pose: jnp.ndarray, hand_yaw: jnp.ndarray) -> jnp.ndarray:

@@ -227,10 +227,10 @@ def make_rollout_from(env: GraspEnv, expert: Expert, num_steps: int, with_obs: b
         obs = jax.vmap(env.observe)(st) if with_obs else {}
         act, est = jax.vmap(expert.act)(est, st)
         nst = jax.vmap(env.step)(st, act)
+        state = obs["state"] if with_obs else jax.vmap(lambda s: env.proprio(s.data)[0])(st)
         rec = dict(obs=obs, action=act, success=nst.success, done=st.done,
                    failed=nst.failed, phase=est.phase,
-                   obj_pos=nst.data.xpos[:, env.ids.obj_body],
-                   state=jax.vmap(lambda s: env.proprio(s.data)[0])(st))
+                   obj_pos=nst.data.xpos[:, env.ids.obj_body], state=state)
         return (nst, est), rec
 
     def rollout(states, expert_keys, phase=None):

@@ -2,7 +2,7 @@
 goals (``make_trials``), and the scripted plan expert rolled out on them (``expert_rollout``).
 
 Shared by the demo generation (``posa_jax.data.generate_tasks``) and the stage-wise evaluation
-(``posa_jax.task_eval``), which sit above the sim and below nothing here.
+(``posa_jax.task_eval``), both a layer above the sim.
 """
 
 from __future__ import annotations
