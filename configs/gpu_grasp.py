@@ -1,13 +1,14 @@
-"""The CPU grasping recipe on three times the scenes: bread and carrot, 600 demos, batch 128.
+"""configs/cpu_grasp.py's recipe on three times the scenes: bread and carrot, 600 demos, batch 128.
 
     python -m posa_jax.data.generate --config configs/gpu_grasp.py
     python -m posa_jax.train --config configs/gpu_grasp.py --workdir runs/gpu_grasp
     python -m posa_jax.evaluate --config configs/gpu_grasp.py --checkpoint runs/gpu_grasp
 
-The model and the recipe are configs/quickstart.py's (48 px, the tiny encoders, the grasp
-head, random shifts); only the data (12 demos per grid cell and object against
-configs/cpu_grasp.py's 4: the CPU runs overfit their 177 scenes), the batch and the evaluation
-grow. One device call runs it all: experiments/gpu_grasp.sh.
+The model and the recipe are configs/cpu_grasp.py's (48 px, the tiny encoders, the grasp
+head in the hand frame, teacher forcing, DART demos, random shifts); only the data (12 demos
+per grid cell and object against its 4: the CPU runs overfit their 177 scenes), the batch and
+the evaluation grow. One device call runs it all: experiments/gpu_grasp.sh. At ffd617b and
+before, the file loaded configs/quickstart.py's recipe (63/100 basic on an H100, docs/grasp.md).
 """
 
 import os
@@ -16,7 +17,7 @@ from posa_jax.config import load_config_file
 
 
 def get_config():
-    c = load_config_file(os.path.join(os.path.dirname(__file__), "quickstart.py"))
+    c = load_config_file(os.path.join(os.path.dirname(__file__), "cpu_grasp.py"))
     c.generate.objects = ("bread", "carrot")   # 2 objects x 25 cells x 12 = 600 demos
     c.generate.demos_per_cell = 12
     c.generate.batch_size = 600

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Several trainings of configs/gpu_grasp.py side by side on one card (training seeds and the
+# uniform-perception baseline), on the data that an experiments/gpu_grasp.sh call left on the
+# same warm machine, then each one's evaluation. The rows of PosA against uniform perception
+# (docs/grasp.md); seed 0 of PosA is gpu_grasp.sh's own run.
+#
+#   source scripts/device_env.sh && OUT=/tmp/out RUNS="posa:1 uniform:0" bash experiments/gpu_seeds.sh
+#
+# Variables: OUT (results: gpu_seeds.tgz and timeline.log), RUNS (variant:seed words; variants
+# below), WORK (gpu_grasp.sh's workdir, default runs/gpu_grasp; its data/ is read), BUDGET
+# (seconds for the whole script, default 560), EVAL_RESERVE (seconds kept for the evaluations,
+# default 120), CONDITIONS (default basic), CONFIG_ARGS (--config.* for every step, as in
+# gpu_grasp.sh). The trainings share the card: each gets 1/n of its memory. A second call goes
+# on where the first stopped (each training resumes from its checkpoint).
+set -uo pipefail
+: "${OUT:?set OUT}"
+W=${WORK:-runs/gpu_grasp}
+R=$W/results/gpu_seeds
+mkdir -p "$R" "$OUT"
+A=${CONFIG_ARGS:-}
+RUNS=${RUNS:-posa:1 posa:2 uniform:0 uniform:1 uniform:2}
+COND=${CONDITIONS:-basic}
+declare -A VARIANT=(
+  [posa]=""
+  # no anchor supervision at all (focal, contrastive and keypoint losses off) and M = 1: the
+  # maps, the keypoints and the grasp head's pooling see untrained anchor logits
+  [uniform]="--config.model.refine=none --config.loss.use_anchor_loss=False --config.loss.keypoint_weight=0.0"
+)
+t0=$(date +%s)
+stamp() { echo "[gpu_seeds +$(( $(date +%s) - t0 ))s] $*" | tee -a "$R/timeline.log"; }
+left() { echo $(( ${BUDGET:-560} - ($(date +%s) - t0) )); }
+pack() { for f in "$R"/*.log; do [ -f "$f" ] && tr '\r' '\n' < "$f" > "$f.txt" && mv "$f.txt" "$f"; done
+         cp "$R/timeline.log" "$OUT/"
+         tar -C "$W/results" -czf "$OUT/gpu_seeds.tgz.part" gpu_seeds && mv "$OUT/gpu_seeds.tgz.part" "$OUT/gpu_seeds.tgz"; }
+compgen -G "$W/data/*/*/episodes.json" > /dev/null \
+  || { stamp "no data under $W/data: run experiments/gpu_grasp.sh on this machine first"; pack; exit 1; }
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>&1
+git rev-parse HEAD > "$R/commit.txt" 2>/dev/null || true
+n=$(wc -w <<< "$RUNS")
+export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))")
+ts=${TRAIN_SECONDS:-$(( $(left) - ${EVAL_RESERVE:-120} ))}
+stamp "train $n runs side by side (at most $ts s each; memory fraction $XLA_PYTHON_CLIENT_MEM_FRACTION)"
+for run in $RUNS; do
+  v=${run%%:*} s=${run##*:} name=${run%%:*}_s${run##*:}
+  [ -n "${VARIANT[$v]+x}" ] || { stamp "unknown variant $v (valid: ${!VARIANT[*]})"; pack; exit 1; }
+  python -m posa_jax.train --config configs/gpu_grasp.py --workdir "$W/runs/$name" $A \
+    ${VARIANT[$v]} --config.seed="$s" --config.data.dir="$W/data" \
+    --config.train.max_seconds="$ts" >> "$R/train_$name.log" 2>&1 &
+done
+wait
+stamp "trainings done"
+pack
+for cond in ${COND//,/ }; do
+  [ "$(left)" -gt 30 ] || break
+  stamp "evaluate $cond (at most $(left) s)"
+  for run in $RUNS; do
+    name=${run%%:*}_s${run##*:}
+    grep '"finished"' "$R/train_$name.log" 2>/dev/null | tail -n 1 | grep -q true \
+      || { stamp "$name: training not finished: run the same call again"; continue; }
+    timeout "$(left)" python -m posa_jax.evaluate --config configs/gpu_grasp.py $A \
+      --checkpoint "$W/runs/$name" --conditions "$cond" \
+      --output "$R/eval_${cond}_$name" > "$R/eval_${cond}_$name.log" 2>&1 &
+  done
+  wait
+  pack
+done
+stamp "done"
+pack
