@@ -12,9 +12,7 @@ normalised per chunk step and executed through IK, EMA weights, a full shuffle, 
 epochs. configs/cpu_grasp.py is the same recipe on twice the demos for twice the epochs.
 """
 
-import ml_collections
-
-from posa_jax.config import base_config, eval_defaults, vit_config
+from posa_jax.config import base_config, eval_defaults, generate_defaults, vit_config
 from posa_jax.sim.defaults import sim_config
 
 
@@ -23,16 +21,10 @@ def get_config():
     size = 48
     c.sim = sim_config()
     c.sim.image_size = size
-    g = c.generate = ml_collections.ConfigDict()
+    g = c.generate = generate_defaults(c.data)
     g.objects = ("bread", "carrot")
     g.demos_per_cell = 2
-    g.first_seed = 0
-    g.num_episodes = 0
     g.batch_size = 50
-    g.data_dir = c.data.get_ref("dir")
-    g.name = c.data.get_ref("name")
-    g.overwrite = False
-    g.yaw_noise = 0.0                # > 0: DART-style executed-yaw perturbations (sim.expert)
     c.data.dir = "runs/quickstart/data"
     c.data.block_episodes = 0        # a full shuffle (the whole split stays decoded)
 

@@ -6,9 +6,7 @@ flow transformer (8 layers, 4 heads, width 256), 1200 demos (6 objects x 25 cell
     python -m posa_jax.evaluate --config configs/sim_grasp.py --checkpoint runs/grasp
 """
 
-import ml_collections
-
-from posa_jax.config import base_config, eval_defaults, text_config, vit_config
+from posa_jax.config import base_config, eval_defaults, generate_defaults, text_config, vit_config
 from posa_jax.sim import objects
 from posa_jax.sim.defaults import sim_config
 
@@ -18,15 +16,8 @@ def get_config():
     c.sim = sim_config()
     c.sim.image_size = 96
     c.sim.num_slots = 7            # the "distractors" condition places 6 distractors
-    g = c.generate = ml_collections.ConfigDict()
-    g.objects = objects.TRAIN_NAMES
-    g.demos_per_cell = 8
-    g.first_seed = 0
-    g.num_episodes = 0             # 0: the whole protocol
-    g.batch_size = 256
-    g.data_dir = c.data.get_ref("dir")
-    g.name = c.data.get_ref("name")
-    g.overwrite = False
+    c.generate = generate_defaults(c.data)   # the whole protocol
+    c.generate.objects = objects.TRAIN_NAMES
     c.data.dir = "data_dir"
 
     m = c.model

@@ -9,6 +9,7 @@ GPU-sized run (the protocol: 6 objects x 25 cells x 8 = 1200 demos):
 
 import ml_collections
 
+from posa_jax.config import generate_defaults
 from posa_jax.sim.defaults import sim_config
 
 
@@ -16,15 +17,8 @@ def get_config():
     c = ml_collections.ConfigDict()
     c.sim = sim_config()
     c.sim.image_size = 64
-    g = c.generate = ml_collections.ConfigDict()
-    g.objects = ("bread", "carrot")      # targets; empty = the condition's default targets
-    g.demos_per_cell = 8                 # protocol: 25 cells x 8 = 200 demos per object
-    g.first_seed = 0                     # inside posa_jax.sim.scene.TRAIN_SEEDS
-    g.num_episodes = 8                   # > 0: only the first N protocol tasks
-    g.batch_size = 8                     # envs per compiled rollout
-    g.data_dir = ""                      # empty: generate and report, write nothing
-    g.name = "posa_sim_grasp"
-    g.overwrite = False
-    g.task = ""                          # a posa_jax.sim.tasks name (box_long, place_side,
-    #                                      carrot_plate): that task's demos instead of grasps
+    g = c.generate = generate_defaults()   # data_dir "": generate and report, write nothing
+    g.objects = ("bread", "carrot")
+    g.num_episodes = 8                   # the first 8 protocol tasks
+    g.batch_size = 8
     return c

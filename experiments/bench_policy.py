@@ -1,6 +1,6 @@
 """Speed of the paper configuration on one GPU, with the PyTorch peer measured in the same run.
 
-    python experiments/bench_policy.py [--out experiments/results/bench_policy.json] [--quick]
+    python -m experiments.bench_policy [--out experiments/results/bench_policy.json] [--quick]
 
 (a) encoders: our CLIP-B/16 vision + DINOv2-B/14 on 2 camera images (batch 1) vs
     transformers' CLIPVisionModel + Dinov2Model in PyTorch eager, bf16 and fp32, random
@@ -15,10 +15,8 @@ import argparse
 import json
 import os
 import re
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -1,7 +1,7 @@
 """Renderer throughput: our batched ray caster vs vmapped ``mjx.ray`` (geom id only) as the peer.
 
-    python experiments/bench_render.py            # GPU: 2 cams 96x96 at 1024 envs + other sizes
-    python experiments/bench_render.py --quick    # CPU smoke run (tiny sizes), same code path
+    python -m experiments.bench_render            # GPU: 2 cams 96x96 at 1024 envs + other sizes
+    python -m experiments.bench_render --quick    # CPU smoke run (tiny sizes), same code path
 
 Scene: the world's MJCF (``posa_jax.sim.assets``) at its home keyframe with every object slot
 placed on the table (so arm, gripper, table, floor and all objects are in view). Both renderers
@@ -17,11 +17,9 @@ import argparse
 import functools
 import json
 import os
-import sys
 import time
 import traceback
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax starts)
 

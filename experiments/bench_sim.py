@@ -1,7 +1,7 @@
 """Benchmark of the MJX grasp world: physics steps/s and expert demo generation demos/minute.
 
-    python experiments/bench_sim.py            # GPU: 1024 and 4096 envs, demo batch 256
-    python experiments/bench_sim.py --quick    # CPU smoke run with tiny sizes
+    python -m experiments.bench_sim            # GPU: 1024 and 4096 envs, demo batch 256
+    python -m experiments.bench_sim --quick    # CPU smoke run with tiny sizes
 
 Physics: a jitted lax.scan of ``env.step`` (vmapped over envs, 10 physics substeps per control
 step, per-env object shapes) under a moving joint command; steps/s counts physics substeps
@@ -16,10 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
 
 import jax  # noqa: E402

@@ -1,6 +1,6 @@
 """Where a training step's time goes, for one config: device step vs host data vs the real loop.
 
-    python experiments/bench_train.py --config configs/sim_grasp.py \
+    python -m experiments.bench_train --config configs/sim_grasp.py \
         [--config.data.decode_threads=4 ...] [--out experiments/results/bench_train.json] [--quick]
 
 Writes a synthetic RLDS dataset of the config's shapes (``tests/synthetic.make_episodes``:
@@ -24,7 +24,6 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402
 from absl import app, flags  # noqa: E402
@@ -40,7 +39,7 @@ from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
                              make_val_loss, open_data, shard_batch)
 from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
-from tests.synthetic import make_episodes  # noqa: E402
+from posa_jax.data.synthetic import make_episodes  # noqa: E402
 
 
 def rate(fn, seconds: float, min_calls: int = 3) -> tuple[float, int]:

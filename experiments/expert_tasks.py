@@ -1,8 +1,8 @@
 """Scripted-expert success on the long-horizon and spatial tasks, stage-wise (Table 2 style).
 
-    python experiments/expert_tasks.py            # 100 scenes per task (GPU)
-    python experiments/expert_tasks.py --quick    # CPU: a few scenes per task
-    python experiments/expert_tasks.py --scenes 24 --tasks place_side,carrot_plate
+    python -m experiments.expert_tasks            # 100 scenes per task (GPU)
+    python -m experiments.expert_tasks --quick    # CPU: a few scenes per task
+    python -m experiments.expert_tasks --scenes 24 --tasks place_side,carrot_plate
 
 Scenes cycle over every instruction combination of a task (held-out ones included), with the
 tasks' evaluation seeds (``posa_jax.sim.task_trials.task_seeds``). Targets (the issue's): overall
@@ -15,10 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
 
 import jax  # noqa: E402

@@ -1,10 +1,10 @@
 """The paper's figures, in the simulated grasp world.
 
-    python experiments/figures.py distance [--results experiments/results/table1/table1.json]
-    python experiments/figures.py attention [--with runs/experiments/posa]
+    python -m experiments.figures distance [--results experiments/results/table1/table1.json]
+    python -m experiments.figures attention [--with runs/experiments/posa]
                                             [--without runs/experiments/no_anchor_loss]
-    python experiments/figures.py grasp_points [--data-dir data_dir --data-name posa_sim_grasp]
-    python experiments/figures.py all [--quick]
+    python -m experiments.figures grasp_points [--data-dir data_dir --data-name posa_sim_grasp]
+    python -m experiments.figures all [--quick]
 
 - distance (Figure 1): distance from the end effector to the grasp point over time, median and
   quartiles per policy and condition, from a table-1 results file (``viz.distance_curves``).
@@ -26,9 +26,8 @@ import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import runs  # noqa: E402,F401  (import path and XLA flag)
+from posa_jax import runs  # noqa: E402,F401  (import path and XLA flag)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -79,13 +78,13 @@ def cross_attention(model, params, inputs: dict, rng, steps: int) -> np.ndarray:
 
 def attention_panel(ckpt: str, condition: str = "basic", seed: int = 0) -> dict:
     """Everything one row pair of Figure 3 needs for one checkpoint."""
-    from posa_jax import evaluate, policies
+    from posa_jax import evaluate, loading, policies
     from posa_jax.data import stats as stats_lib
     from posa_jax.sim import objects
     from posa_jax.sim.env import GraspEnv
-    config, folder = evaluate.load_checkpoint(ckpt)
-    env = GraspEnv(evaluate.sim_of(config))
-    pol, params, tok = evaluate.build_learned(config, folder, env, 10)
+    config, folder = loading.load_checkpoint(ckpt)
+    env = GraspEnv(loading.sim_of(config))
+    pol, params, tok = loading.build_learned(config, folder, env, 10).parts()
     targets = tuple(config.get("eval", {}).get("objects", ())) or None  # trained objects
     scenes, keys, names, _ = evaluate.make_trials(env, condition, 1, targets or None)
     st = jax.vmap(env.reset)(keys[:1], jax.tree.map(lambda x: x[:1], scenes))
@@ -210,7 +209,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-episodes", type=int, default=0)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    res_root = os.path.join(runs.HERE, "results", *(["quick"] if a.quick else []))
+    res_root = os.path.join(runs.ROOT, "experiments", "results", *(["quick"] if a.quick else []))
     out = a.out or os.path.join(res_root, "figures")
     os.makedirs(out, exist_ok=True)
     runs_dir = runs.default_runs_dir(a.quick)

@@ -1,6 +1,6 @@
 """Gallery of rendered scenes: one row per evaluation condition, head | wrist camera side by side.
 
-    python experiments/gallery.py [--size 128] [--seed 1000000000] [--out PATH]
+    python -m experiments.gallery [--size 128] [--seed 1000000000] [--out PATH]
 
 Scenes come from ``posa_jax.sim.scene.sample`` (evaluation seeds) and images from
 ``GraspEnv.observe`` (so exactly what the policy sees, via ``posa_jax.sim.render``) at the
@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import posa_jax  # noqa: E402,F401
 import jax  # noqa: E402

@@ -9,7 +9,7 @@
 # Variables: CONFIG, RUN (workdir), DATA (data dir, default runs/data), GEN_ARGS / TRAIN_ARGS
 # (extra --config.* flags), TRAIN_SECONDS (time budget of this call's training), EVAL (flags
 # for posa_jax.evaluate; empty = no evaluation), RESULTS (where logs, plots and tables are
-# copied, default $RUN/results), DIAGNOSE (seconds for experiments/diagnose_policy.py on the
+# copied, default $RUN/results), DIAGNOSE (seconds for posa_jax/diagnose.py on the
 # DIAGNOSE_SPLIT split, default val, after the evaluation: chunk errors, anchor-map quality, a
 # short closed loop in evaluation scenes and in the demos' own; default 120, 0 = skip; its
 # failure does not stop the chain).
@@ -58,7 +58,7 @@ if [ -n "${EVAL:-}" ]; then
 fi
 if [ "${DIAGNOSE:-120}" -gt 0 ]; then
   log "diagnosing (at most ${DIAGNOSE:-120} s)"
-  timeout "${DIAGNOSE:-120}" python experiments/diagnose_policy.py --checkpoint "$RUN" \
+  timeout "${DIAGNOSE:-120}" python -m posa_jax.diagnose --checkpoint "$RUN" \
     --data-dir "$DATA" --split "${DIAGNOSE_SPLIT:-val}" --episodes 5 --scenes 2 --no-expert \
     --demo-scenes --expert-draws "${EXPERT_DRAWS:-4}" \
     --out "$RESULTS/diagnose.json" >"$RESULTS/diagnose.log" 2>&1 || log "diagnose: rc $?"

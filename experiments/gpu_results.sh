@@ -40,11 +40,11 @@ stage() { local t=$1 name=$2; shift 2; echo "[gpu] $name (limit ${t} s)"; local 
   pack; }
 # On the device machine only a few files come back: keep one archive of $R, refreshed per stage.
 pack() { [ -z "${PACK:-}" ] || tar czf "$PACK" --exclude=videos -C "$R" . ; }
-[ "${T_SIM:-80}" -gt 0 ] && stage "${T_SIM:-80}" bench_sim python experiments/bench_sim.py \
+[ "${T_SIM:-80}" -gt 0 ] && stage "${T_SIM:-80}" bench_sim python -m experiments.bench_sim \
   --control-steps 10 --demo-batch 0 --out "$R/bench_sim.json"
 [ "${T_POLICY:-140}" -gt 0 ] && stage "${T_POLICY:-140}" bench_policy \
-  python experiments/bench_policy.py --repeats 20 ${POLICY_ARGS:-} --out "$R/bench_policy.json"
-[ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python experiments/bench_train.py \
+  python -m experiments.bench_policy --repeats 20 ${POLICY_ARGS:-} --out "$R/bench_policy.json"
+[ "${T_TRAIN:-0}" -gt 0 ] && stage "$T_TRAIN" bench_train python -m experiments.bench_train \
   --config configs/sim_grasp.py ${BENCH_TRAIN_ARGS:-} --out "$R/bench_train.json"
 # GEN_ARGS / TRAIN_ARGS replace the defaults below (300 demos, 6000 steps); EVAL="" skips the
 # evaluation (unset: 100 trials per object).

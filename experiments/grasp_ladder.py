@@ -1,6 +1,6 @@
 """The diagnostic ladder of a grasp config: each rung one command, all results in one JSON.
 
-    python experiments/grasp_ladder.py --config configs/cpu_grasp.py --runs runs/ladder \
+    python -m experiments.grasp_ladder --config configs/cpu_grasp.py --runs runs/ladder \
         --out experiments/results/grasp_ladder_cpu.json
 
 Rungs (each is a plain CLI call; a finished one is skipped when the command is run again):
@@ -12,7 +12,7 @@ Rungs (each is a plain CLI call; a finished one is skipped when the command is r
   2. the policy itself, trained and judged the same way (closed-loop success, basic);
   3. the same policy with every camera image blanked (``config.eval.blank_images``): it must
      fail without its cameras;
-  4. ``scene_use`` of its first chunk on the validation split (``diagnose_policy.py``): 1 reads
+  4. ``scene_use`` of its first chunk on the validation split (``posa_jax.diagnose``): 1 reads
      the scene as well as the expert, 0 is blind.
 ``--variant NAME=FLAGS`` (repeatable) trains and judges further variants (rung 2 only), e.g.
 ``--variant uniform=--config.model.refine=none``. Writes the JSON with each rung's command,
@@ -73,8 +73,8 @@ def judge(config: str, workdir: str, trials: int, flags: list[str], logs: str,
 
 def scene_use(workdir: str, data_dir: str, logs: str) -> dict:
     out = os.path.join(workdir, "diagnose_val.json")
-    cmd = [sys.executable, os.path.join("experiments", "diagnose_policy.py"), "--checkpoint",
-           workdir, "--data-dir", data_dir, "--split", "val", "--episodes", "12", "--scenes",
+    cmd = [sys.executable, "-m", "posa_jax.diagnose", "--checkpoint", workdir,
+           "--data-dir", data_dir, "--split", "val", "--episodes", "12", "--scenes",
            "0", "--expert-draws", "2", "--out", out]
     secs = None if os.path.isfile(out) else sh(cmd, os.path.join(logs, "diagnose_val.log"))
     d = json.load(open(out))

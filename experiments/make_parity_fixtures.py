@@ -1,7 +1,7 @@
 """Build the tiny Hugging Face parity fixtures under tests/fixtures/hf/ (needs torch).
 
     pip install -e '.[parity]'     # torch==2.13.0 (CPU)
-    python experiments/make_parity_fixtures.py [--out tests/fixtures/hf]
+    python -m experiments.make_parity_fixtures [--out tests/fixtures/hf]
 
 Writes two folders, each a loadable Hugging Face checkpoint plus the PyTorch outputs on fixed
 inputs (``parity.npz``); tests/test_weights.py reads them without torch:

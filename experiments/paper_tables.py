@@ -1,8 +1,8 @@
 """The paper's tables 1, 3, 4 and 5, reproduced in the simulated grasp world.
 
-    python experiments/paper_tables.py table1 --quick        # CPU, a few minutes
-    python experiments/paper_tables.py table1                # one GPU, configs/sim_grasp.py
-    python experiments/paper_tables.py all [--budget 540] [--runs runs/experiments]
+    python -m experiments.paper_tables table1 --quick        # CPU, a few minutes
+    python -m experiments.paper_tables table1                # one GPU, configs/sim_grasp.py
+    python -m experiments.paper_tables all [--budget 540] [--runs runs/experiments]
 
 Tables (rows are policy variants, each a set of config overrides, see ``VARIANTS``):
   table1  PosA vs the uniform-perception baseline (refine "none", no anchor loss) vs a plain
@@ -46,10 +46,9 @@ import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import runs  # noqa: E402  (sets up the import path and the XLA flag)
-import tables  # noqa: E402
+from posa_jax import runs  # noqa: E402  (sets up the import path and the XLA flag)
+from posa_jax import tables  # noqa: E402
 
 from posa_jax.sim import scene as scene_lib  # noqa: E402
 
@@ -197,7 +196,7 @@ def run_table(table: str, args, cfg, budget) -> tuple[str, str]:
     runs.ensure_dataset(cfg)
     payload, md = BUILDERS[table](cfg, targs, budget)
     payload.setdefault("meta", {})["mode"] = "quick" if args.quick else "gpu"
-    root = args.out or os.path.join(runs.HERE, "results", *(["quick"] if args.quick else []))
+    root = args.out or os.path.join(runs.ROOT, "experiments", "results", *(["quick"] if args.quick else []))
     out = tables.write_outputs(os.path.join(root, table), table, payload, md)
     seed_plot(payload, os.path.join(root, table, f"{table}_seeds.png"))
     return out

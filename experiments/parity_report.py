@@ -1,7 +1,7 @@
 """Max-abs differences of our CLIP / DINOv2 modules from the recorded PyTorch transformers
 outputs on the committed tiny fixtures (fp32, whatever device JAX runs on).
 
-    python experiments/parity_report.py [--out experiments/results/parity.json]
+    python -m experiments.parity_report [--out experiments/results/parity.json]
 """
 
 from __future__ import annotations
@@ -11,10 +11,8 @@ import json
 import os
 import platform
 import subprocess
-import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
 
 import posa_jax  # noqa: E402,F401  (XLA CPU flag)
 import jax  # noqa: E402

@@ -18,6 +18,9 @@ t..t+H-1; the gripper stays absolute (an open/close command, not a position).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
 ACTION_DIM = STATE_DIM = 17
@@ -143,6 +146,45 @@ def chunk_width(model_cfg) -> int:
     return EE_WIDTH if action_mode(model_cfg) == "ee" else int(model_cfg.action_dim)
 
 
+# ------------------------------------------------------------ reading the statistics
+# The dataset's statistics (``posa_jax.data.stats``, which computes them with this module's
+# chunk functions) as the codec reads them: normalisation is (x - mean) / max(std, STD_FLOOR).
+STD_FLOOR = 1e-3
+
+
+def mean_scale(entry: Mapping[str, Any], std_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, max(std, std_floor)) of a statistics entry (``posa_jax.data.stats``), float32."""
+    mean = np.asarray(entry["mean"], np.float32)
+    scale = np.maximum(np.asarray(entry["std"], np.float32), np.float32(std_floor))
+    return mean, scale
+
+
+def require_relative(stats: Mapping[str, Any], where: str = "the dataset") -> None:
+    """ValueError unless ``stats`` holds ``relative_action`` (model.relative_actions=True)."""
+    if "relative_action" not in stats:
+        raise ValueError(f"{where} has no 'relative_action' statistics (written by "
+                         f"posa_jax.data.rlds.write_episodes since relative action chunks "
+                         f"exist); re-generate the dataset, or train with "
+                         f"--config.model.relative_actions=False")
+
+
+def require_chunk_steps(stats: Mapping[str, Any], chunk: int,
+                        where: str = "the dataset") -> None:
+    """ValueError unless ``stats`` holds ``relative_action_steps`` for ``chunk`` offsets
+    (``config.model.chunk_step_stats=True``)."""
+    require_relative(stats, where)
+    entry = stats.get("relative_action_steps")
+    if entry is None:
+        raise ValueError(f"{where} has no 'relative_action_steps' statistics (per chunk step; "
+                         f"written by posa_jax.data.rlds.write_episodes since they exist); "
+                         f"re-generate the dataset, or train with "
+                         f"--config.model.chunk_step_stats=False")
+    if len(entry["mean"]) != chunk:
+        raise ValueError(f"{where}'s 'relative_action_steps' statistics cover chunks of "
+                         f"{len(entry['mean'])} steps, the model's chunk is {chunk}; "
+                         f"re-generate the statistics with chunk={chunk}")
+
+
 class Codec:
     """One action codec for the loader and the policy: absolute commands <-> the network's
     normalised chunks.
@@ -163,8 +205,6 @@ class Codec:
 
     def __init__(self, mode: str, stats, chunk: int, relative: bool = False,
                  chunk_steps: bool = False, where: str = "the dataset"):
-        from posa_jax.data import stats as stats_lib  # (stats imports this module)
-
         if mode not in ACTION_MODES:
             raise ValueError(f"unknown action mode {mode!r}; valid: {', '.join(ACTION_MODES)}")
         self.mode, self.stats, self.chunk = mode, stats, int(chunk)
@@ -185,14 +225,14 @@ class Codec:
                 raise ValueError("chunk_steps=True normalises relative chunks; it needs "
                                  "relative=True (config.model.relative_actions)")
             if chunk_steps:
-                stats_lib.require_chunk_steps(stats, self.chunk, where)
+                require_chunk_steps(stats, self.chunk, where)
             elif relative:
-                stats_lib.require_relative(stats, where)
+                require_relative(stats, where)
             self.key = ("relative_action_steps" if chunk_steps else "relative_action") \
                 if relative else "action"
         # once, not per window: the loader encodes every training window with them
-        self._mean, self._scale = stats_lib._mean_scale(
-            stats[self.key], stats.get("std_floor", stats_lib.STD_FLOOR))
+        self._mean, self._scale = mean_scale(
+            stats[self.key], stats.get("std_floor", STD_FLOOR))
 
     @classmethod
     def for_model(cls, model_cfg, stats, where: str = "the dataset") -> "Codec":

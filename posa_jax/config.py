@@ -21,6 +21,8 @@ from __future__ import annotations
 import difflib
 import importlib.util
 import os
+from collections.abc import Mapping
+from typing import Any
 
 import ml_collections
 
@@ -215,6 +217,47 @@ def eval_defaults() -> ml_collections.ConfigDict:
         prefix_steps=-1, prefix_schedule="exp",  # previous chunk inpainted (LearnedPolicy)
         blank_images=False,  # the image-blanked check: learned policies see flat grey images
         expert=True))  # the quickstart judges the scripted expert beside its policy
+
+
+def with_defaults(saved: Mapping[str, Any],
+                  sections: Mapping[str, ml_collections.ConfigDict] | None = None
+                  ) -> ml_collections.ConfigDict:
+    """A saved config (a run's config.json) merged over today's defaults, once, at load: every
+    key ``base_config`` (and ``sections``, e.g. ``{"eval": eval_defaults()}``, for the sections
+    the saved config has) defines is there, with the saved value where there is one, so code
+    reads ``config.model.x`` without a fallback for runs saved before ``x`` existed. Keys the
+    schema no longer has are kept."""
+    def merge(default, value):
+        if isinstance(default, Mapping) and isinstance(value, Mapping):
+            out = dict(default)
+            out.update({k: merge(default.get(k), v) for k, v in value.items()})
+            return out
+        return value
+
+    defaults = base_config().to_dict()
+    for name, section in (sections or {}).items():
+        if name in saved:
+            defaults[name] = section.to_dict()
+    return ml_collections.ConfigDict(merge(defaults, dict(saved)))
+
+
+def generate_defaults(data: ml_collections.ConfigDict | None = None) -> ml_collections.ConfigDict:
+    """The ``generate`` section read by ``posa_jax.data.generate``. With a config's ``data``
+    section, the demos are written where the trainer reads them (``data_dir`` and ``name`` are
+    references to ``data.dir`` and ``data.name``); without one, nothing is written."""
+    g = ml_collections.ConfigDict()
+    g.objects = ()                 # target objects; () = the condition's default targets
+    g.demos_per_cell = 8           # protocol: 25 grid cells x this many demos per object
+    g.first_seed = 0               # inside posa_jax.sim.scene.TRAIN_SEEDS
+    g.num_episodes = 0             # > 0: only the first N protocol tasks
+    g.batch_size = 256             # envs per compiled rollout
+    g.data_dir = data.get_ref("dir") if data is not None else ""  # "": write nothing
+    g.name = data.get_ref("name") if data is not None else "posa_sim_grasp"
+    g.overwrite = False
+    g.task = ""                    # a posa_jax.sim.tasks name (box_long, place_side,
+    #                                carrot_plate): that task's demos instead of grasps
+    g.yaw_noise = 0.0              # > 0: DART-style executed-yaw perturbations (sim.expert)
+    return g
 
 
 def validate_config(cfg: ml_collections.ConfigDict,

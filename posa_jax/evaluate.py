@@ -26,19 +26,15 @@ import time
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
-from posa_jax import checkpoint as ckpt_lib
 from posa_jax import compile_cache, policies
-from posa_jax.config import eval_defaults  # noqa: F401 (re-exported: the eval section)
-from posa_jax.models import policy as policy_lib
+from posa_jax.loading import prefix_of, resolve_policy
 from posa_jax.provenance import provenance
-from posa_jax.sim import objects, scene as scene_lib
-from posa_jax.sim.defaults import sim_config
-from posa_jax.sim.env import ACTION_DIM, STATE_DIM, GraspEnv
+from posa_jax.sim import objects, rollout as rollout_lib, scene as scene_lib
+from posa_jax.sim.env import GraspEnv
 from posa_jax.sim.expert import Expert, tcp_yaw, yaw_gap
-from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
+from posa_jax.stats import wilson
 
 REVERSAL_DEADBAND = 0.002  # m per control step
 
@@ -57,73 +53,6 @@ def eval_seeds(condition: str, n: int) -> np.ndarray:
     return scene_lib.check_seeds(lo + np.arange(n), "eval")
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion k / n; its bound is exactly 0 at
-    k = 0 and exactly 1 at k = n (where the formula's float rounding can miss them)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (0.0 if k == 0 else float(max(0.0, mid - half)),
-            1.0 if k == n else float(min(1.0, mid + half)))
-
-
-# ----------------------------------------------------------------------------- checkpoints
-def load_checkpoint(path: str):
-    """(config, export folder) of a workdir or its export/ folder; nothing is compiled."""
-    folder = os.path.join(path, "export") if os.path.isdir(os.path.join(path, "export")) else path
-    if not os.path.isfile(os.path.join(folder, "config.json")):
-        raise FileNotFoundError(f"{path} is not a trained run: no config.json in {folder}")
-    config = ml_collections.ConfigDict(ckpt_lib.read_json(os.path.join(folder, "config.json")))
-    return config, folder
-
-
-def sim_of(config) -> ml_collections.ConfigDict:
-    """The world a checkpoint's ``config`` was trained in: its ``sim`` section, or, for a
-    config without one (``configs/tiny.py``), the defaults at the model's image size."""
-    if "sim" in config:
-        return config.sim
-    sim = sim_config()
-    sim.image_size = int(config.model.image_size)
-    return sim
-
-
-def check_env_compatible(config, env: GraspEnv, path: str) -> None:
-    """ValueError naming each mismatch between a checkpoint's model and the env (before any
-    compile)."""
-    m = config.model
-    want = dict(num_cameras=len(env.cfg.camera_names), image_size=env.height,
-                action_dim=ACTION_DIM, state_dim=STATE_DIM)
-    diffs = [f"model.{k}: checkpoint {m[k]} vs env {v}" for k, v in want.items() if m[k] != v]
-    if diffs:
-        raise ValueError(f"checkpoint {path} does not fit this env:\n  " + "\n  ".join(diffs)
-                         + "\nevaluate with the sim config it was trained for (--config)")
-
-
-def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
-                  prefix: tuple[int, str] | None = None):
-    """(LearnedPolicy, params, tokenizer) of an export folder; ``prefix`` (steps, schedule)
-    of its chunk inpainting, default ``eval_defaults``'s."""
-    prefix = prefix or prefix_of({})
-    tokenizer = make_tokenizer(config)
-    model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
-    like = jax.eval_shape(lambda r: policy_lib.init_params(model, r), jax.random.key(0))
-    _, params, stats = ckpt_lib.load_export(folder, like)
-    pol = policies.LearnedPolicy(env, model, stats, replan_every, prefix_steps=prefix[0],
-                                 prefix_schedule=prefix[1])
-    return pol, params, tokenizer
-
-
-def prefix_of(config) -> tuple[int, str]:
-    """(``config.eval.prefix_steps``, ``prefix_schedule``), the defaults of ``eval_defaults``
-    for configs saved before the keys existed (-1: the whole overlap, ``LearnedPolicy``)."""
-    ev, d = config.get("eval", {}), eval_defaults()
-    return (int(ev.get("prefix_steps", d.prefix_steps)),
-            str(ev.get("prefix_schedule", d.prefix_schedule)))
-
-
 # ----------------------------------------------------------------------------- rollout
 def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False):
     """fn(params, env_keys [B], scenes [B], tokens [B, L], rng) -> traj dict of [T, B, ...]:
@@ -133,28 +62,23 @@ def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False
     its info (a learned policy's anchor maps and ``plan``, the chunk [30, 17] it executes)."""
     expert = Expert(env)
 
-    def rollout(params, env_keys, scenes, tokens, rng):
-        def one_step(carry, t):
-            st, ps, key = carry
-            key, k = jax.random.split(key)
-            ps, act, info = policy.act(params, ps, st, t, k)
-            nst = jax.vmap(env.step)(st, act)
-            prop, ee, _ = jax.vmap(lambda s: env.proprio(s.data))(nst)
-            gp, gyaw = jax.vmap(expert.grasp_pose)(nst)
-            hand = nst.data.site_xmat[:, env.ids.tcp_site].reshape(-1, 3, 3)
-            rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), grip=act[:, -1],
-                       yaw_err=jax.vmap(yaw_gap)(tcp_yaw(hand), gyaw),
-                       opening=prop[:, 7], success=nst.success, done=nst.done,
-                       failed=nst.failed)
-            if record_obs:
-                rec.update(images=policies.observe_batch(env, st)["images"], **info)
-            return (nst, ps, key), rec
+    def record(st, act, nst, info, t):
+        prop, ee, _ = jax.vmap(lambda s: env.proprio(s.data))(nst)
+        gp, gyaw = jax.vmap(expert.grasp_pose)(nst)
+        hand = nst.data.site_xmat[:, env.ids.tcp_site].reshape(-1, 3, 3)
+        rec = dict(ee=ee, dist=jnp.linalg.norm(ee - gp, axis=-1), grip=act[:, -1],
+                   yaw_err=jax.vmap(yaw_gap)(tcp_yaw(hand), gyaw),
+                   opening=prop[:, 7], success=nst.success, done=nst.done,
+                   failed=nst.failed)
+        if record_obs:
+            rec.update(images=policies.observe_batch(env, st)["images"], **info)
+        return rec
 
+    def rollout(params, env_keys, scenes, tokens, rng):
         st = jax.vmap(env.reset)(env_keys, scenes)
-        k0, rng = jax.random.split(rng)
-        ps = policy.init(params, k0, st, tokens)
-        _, traj = jax.lax.scan(one_step, (st, ps, rng), jnp.arange(num_steps, dtype=jnp.int32))
-        return traj
+        actor = rollout_lib.policy_start(policy, params, st, tokens, rng)
+        return rollout_lib.run(env, rollout_lib.policy_actor(policy, params), st, actor,
+                               num_steps, rollout_lib.record_with(record))[3]
 
     return rollout
 
@@ -288,21 +212,11 @@ def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) ->
     return float(np.median(times))
 
 
-def resolve_policy(spec: str, env: GraspEnv, replan_every: int,
-                   prefix: tuple[int, str] | None = None):
-    """(label, policy, params, tokenizer, arch_key) for a checkpoint path or expert/random;
-    ``prefix``: ``LearnedPolicy``'s inpainted prefix (steps, schedule; ``build_learned``)."""
-    prefix = prefix or prefix_of({})
-    if spec in ("expert", "random"):
-        pol = policies.ExpertPolicy(env) if spec == "expert" else policies.RandomPolicy(env)
-        return spec, pol, None, ByteTokenizer(), spec
-    config, folder = load_checkpoint(spec)
-    check_env_compatible(config, env, spec)
-    pol, params, tok = build_learned(config, folder, env, replan_every, prefix)
-    arch = json.dumps(ckpt_lib.config_to_dict(config)["model"], sort_keys=True) + \
-        json.dumps(config.loss.to_dict(), sort_keys=True, default=str) + f"prefix={prefix}"
-    label = os.path.basename(os.path.normpath(spec.replace("/export", ""))) or spec
-    return label, pol, params, tok, arch
+def video_trials(env: GraspEnv, condition: str, targets, n: int):
+    """(scenes, env keys, object names, indices [n]) of the recorded episodes: one held-out
+    scene per evaluated object (``targets``, as the cells are judged), the first ``n``."""
+    scenes, env_keys, names, _ = make_trials(env, condition, 1, tuple(targets) or None)
+    return scenes, env_keys, names, np.arange(min(n, len(names)))
 
 
 def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
@@ -313,12 +227,11 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
     resolved = [resolve_policy(c, env, int(ev.replan_every), prefix)  # no compile
                 for c in checkpoints]
     if ev.get("blank_images", False):  # the diagnostic: a policy must fail without its cameras
-        for label, pol, *_ in resolved:
-            if isinstance(pol, policies.LearnedPolicy):
-                pol.blank_images = True
-        resolved = [(label + ("_blank" if isinstance(pol, policies.LearnedPolicy) else ""),
-                     pol, params, tok, arch + "blank")
-                    for label, pol, params, tok, arch in resolved]
+        for r in resolved:
+            if isinstance(r.policy, policies.LearnedPolicy):
+                r.policy.blank_images = True
+                r.label += "_blank"
+            r.arch_key += "blank"
     evaluator = Evaluator(env, int(config.sim.episode_length), int(ev.max_batch))
     os.makedirs(output, exist_ok=True)
     results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
@@ -330,7 +243,8 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
                                    f"{scene_lib.EVAL_SEEDS[0]}"),
                    policies={})
     per_episode = {}
-    for label, pol, params, tok, arch in resolved:
+    for r in resolved:
+        label, pol, params, tok, arch = r.label, r.policy, r.params, r.tokenizer, r.arch_key
         cells = {}
         ms = inference_ms(pol, params, env, tok)
         for cond in conditions:
@@ -349,9 +263,7 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
         if videos and isinstance(pol, policies.LearnedPolicy):
             from posa_jax import viz
             rec = evaluator.rollout_for(arch, pol, record_obs=True)
-            scenes, env_keys, names, _ = make_trials(env, conditions[0], 1,
-                                                     tuple(ev.objects) or None)
-            idx = np.arange(min(videos, len(names)))
+            scenes, env_keys, names, idx = video_trials(env, conditions[0], ev.objects, videos)
             tokens = jnp.asarray(tok([objects.instruction(names[i]) for i in idx]))
             traj = jax.device_get(rec(params, _take(env_keys, idx), _take(scenes, idx), tokens,
                                       jax.random.PRNGKey(7)))

@@ -10,7 +10,7 @@ the scenes of a split's demos (rebuilt from their metadata, ``generate.demo_scen
 ``--draws`` times with other flow noise. Each rollout *branches* once:
 
 - at its first grasp (gripper command closed for 5 steps while the fingers stay more than 1 cm
-  apart for the last 3: stopped by the object, as ``experiments/closed_loop_checks.py``
+  apart for the last 3: stopped by the object, as ``posa_jax/closed_loop_checks.py``
   counts it). The expert first tries to go on in LIFT with the hand closed; if that does not
   succeed (the object slips or was pinched at an edge) it starts over from APPROACH instead,
   which opens the hand, rises to the hover point, aligns and grasps again. So a grasp is
@@ -19,12 +19,12 @@ the scenes of a split's demos (rebuilt from their metadata, ``generate.demo_scen
 - never if the episode ended before (the policy succeeded, diverged or knocked something).
 
 The expert's continuation from the branch state (step counter reset, so it has a whole
-episode) is recorded exactly as a demo (``generate.episode_from_rollout``: observations, the
-expert's actions, cut at success; failed continuations are dropped) with the scene's metadata.
+episode) is recorded exactly as a demo (``data.rollout_episodes``: observations, the expert's
+actions, cut at success; failed continuations are dropped) with the scene's metadata.
 ``write_augmented`` stores them beside the demos as a new dataset: split ``train`` = the
 demos' train episodes + the recovery episodes (the statistics come from it), ``val`` = the
 demos' val split, and ``demos`` = the demos' train episodes alone (their scenes rebuild from
-the metadata: ``diagnose_policy.py --split demos --demo-scenes``). Nothing of the source
+the metadata: ``posa_jax.diagnose --split demos --demo-scenes``). Nothing of the source
 dataset is changed. Each recovery episode's first frame is the branch state, not home.
 ``--control`` writes the same amount of plain expert data instead: the expert from the start
 of each scene with other keys (``<name>_redo``), to tell recovery data from more data.
@@ -42,9 +42,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posa_jax import evaluate as E
+from posa_jax import loading
 from posa_jax.data import generate, rlds
-from posa_jax.sim import expert as expert_lib, objects, scene as scene_lib
+from posa_jax.data.rollout_episodes import episode_from_rollout
+from posa_jax.sim import expert as expert_lib, objects, rollout as rollout_lib, scene as scene_lib
 from posa_jax.sim.env import GraspEnv
 from posa_jax.tokenizer import make_tokenizer
 
@@ -61,34 +62,30 @@ def make_branch_rollout(env: GraspEnv, policy, timeout: int, hold: float = 0.01)
     if timeout < 1:
         raise ValueError(f"timeout={timeout} must be >= 1 control step")
 
-    def rollout(params, env_keys, scenes, tokens, rng):
-        def one_step(carry, t):
-            st, ps, key, br, kind, at, closed, held = carry
-            key, k = jax.random.split(key)
-            ps, act, _ = policy.act(params, ps, st, t, k)
-            nst = jax.vmap(env.step)(st, act)
-            opening = jax.vmap(lambda s: env.proprio(s.data)[0][7])(nst)
-            closed = jnp.where(act[:, -1] > 0.5, closed + 1, 0)
-            held = jnp.where(opening > hold, held + 1, 0)
-            grasp = (closed >= 5) & (held >= 3)
-            open_ = (kind == NONE) & (at < 0)          # not branched and not ended yet
-            ended = open_ & st.done                    # ended before any branch: never
-            fire = open_ & ~nst.done & (grasp | (t + 1 >= timeout))
-            new_kind = jnp.where(grasp, GRASP, TIMEOUT).astype(jnp.int32)
-            br = jax.tree.map(lambda a, b: jnp.where(
-                fire.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), br, nst)
-            kind = jnp.where(fire, new_kind, kind)
-            at = jnp.where(fire, t + 1, jnp.where(ended, -2, at))
-            return (nst, ps, key, br, kind, at, closed, held), None
+    def track(memo, st, act, nst, info, t):
+        br, kind, at, closed, held = memo
+        opening = jax.vmap(lambda s: env.proprio(s.data)[0][7])(nst)
+        closed = jnp.where(act[:, -1] > 0.5, closed + 1, 0)
+        held = jnp.where(opening > hold, held + 1, 0)
+        grasp = (closed >= 5) & (held >= 3)
+        open_ = (kind == NONE) & (at < 0)          # not branched and not ended yet
+        ended = open_ & st.done                    # ended before any branch: never
+        fire = open_ & ~nst.done & (grasp | (t + 1 >= timeout))
+        new_kind = jnp.where(grasp, GRASP, TIMEOUT).astype(jnp.int32)
+        br = jax.tree.map(lambda a, b: jnp.where(
+            fire.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), br, nst)
+        kind = jnp.where(fire, new_kind, kind)
+        at = jnp.where(fire, t + 1, jnp.where(ended, -2, at))
+        return (br, kind, at, closed, held), None
 
+    def rollout(params, env_keys, scenes, tokens, rng):
         st = jax.vmap(env.reset)(env_keys, scenes)
-        k0, rng = jax.random.split(rng)
-        ps = policy.init(params, k0, st, tokens)
-        b = tokens.shape[0]
-        zi = jnp.zeros((b,), jnp.int32)
-        carry = (st, ps, rng, st, zi, zi - 1, zi, zi)
-        carry, _ = jax.lax.scan(one_step, carry, jnp.arange(timeout, dtype=jnp.int32))
-        br, kind, at = carry[3], carry[4], carry[5]
+        actor = rollout_lib.policy_start(policy, params, st, tokens, rng)
+        zi = jnp.zeros((tokens.shape[0],), jnp.int32)
+        memo = (st, zi, zi - 1, zi, zi)
+        _, _, memo, _ = rollout_lib.run(env, rollout_lib.policy_actor(policy, params), st,
+                                        actor, timeout, track, memo)
+        br, kind, at = memo[:3]
         br = br.replace(t=jnp.zeros_like(br.t), hold=jnp.zeros_like(br.hold))
         return br, kind, jnp.where(kind == NONE, -1, at)
 
@@ -158,7 +155,7 @@ def collect(env: GraspEnv, policy, params, tokenizer, episodes, draws: int = 1,
         tries = [] if kind[b] == NONE else (
             [(lift_of[b], "lift")] if b in lift_of else []) + [(b, "approach")]
         for col, how in tries:
-            ep = generate.episode_from_rollout(traj, col, m["object"], m["condition"],
+            ep = episode_from_rollout(traj, col, m["object"], m["condition"],
                                                m["seed"], m["grid_cell"])
             if ep is not None:
                 kept.append(ep)
@@ -227,7 +224,7 @@ def main(argv=None):
     ap.add_argument("--overwrite", action="store_true")
     ap.add_argument("--summary", default=None, help="JSON summary (default: beside the data)")
     a = ap.parse_args(argv)
-    cfg, folder = E.load_checkpoint(a.checkpoint)
+    cfg, folder = loading.load_checkpoint(a.checkpoint)
     if "sim" not in cfg:
         raise SystemExit(f"{a.checkpoint}: its config has no sim section, so the world its "
                          "demos came from is unknown; train it with a config that has one")
@@ -244,12 +241,13 @@ def main(argv=None):
     except ValueError:
         val = []
     env = GraspEnv(cfg.sim)
-    E.check_env_compatible(cfg, env, a.checkpoint)
+    loading.check_env_compatible(cfg, env, a.checkpoint)
     replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
     if a.control:  # the expert alone: no network to load
         pol, params, tok = None, None, make_tokenizer(cfg)
     else:
-        pol, params, tok = E.build_learned(cfg, folder, env, replan, E.prefix_of(cfg))
+        r = loading.build_learned(cfg, folder, env, replan, loading.prefix_of(cfg))
+        pol, params, tok = r.policy, r.params, r.tokenizer
     demos = [src[i] for i in range(len(src))]
     kept, summary = collect(env, pol, params, tok, demos, a.draws, a.timeout, a.seed)
     if not kept:

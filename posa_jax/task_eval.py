@@ -25,11 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posa_jax.evaluate import prefix_of, resolve_policy, wilson
+from posa_jax.loading import prefix_of, resolve_policy
 from posa_jax.provenance import provenance
-from posa_jax.sim import scene as scene_lib, tasks
+from posa_jax.sim import rollout as rollout_lib, scene as scene_lib, tasks
 from posa_jax.sim.task_env import TaskEnv
 from posa_jax.sim.task_trials import expert_rollout, make_trials
+from posa_jax.stats import wilson
 
 STAGE_LABELS = {"open_put_down": "Open&Put down", "pick_up": "Pick up", "put_in": "Put in",
                 "at_side": "At side", "pick_end": "Pick (named end)",
@@ -39,19 +40,16 @@ STAGE_LABELS = {"open_put_down": "Open&Put down", "pick_up": "Pick up", "put_in"
 def policy_rollout(env: TaskEnv, policy, num_steps: int):
     """fn(params, env_keys, scenes, goals, tokens [B, L], rng) -> traj [T, B, ...] with ee,
     success, done, failed, stage. ``policy``: the posa_jax.policies contract."""
+    def record(st, act, nst, info, t):
+        ee = jax.vmap(lambda s: env.proprio(s.data)[1])(nst)
+        return dict(ee=ee, success=nst.success, done=nst.done, failed=nst.failed,
+                    stage=nst.stage)
+
     def rollout(params, env_keys, scenes, goals, tokens, rng):
-        def one_step(carry, t):
-            st, ps, key = carry
-            key, k = jax.random.split(key)
-            ps, act, _ = policy.act(params, ps, st, t, k)
-            nst = jax.vmap(env.step)(st, act)
-            ee = jax.vmap(lambda s: env.proprio(s.data)[1])(nst)
-            return (nst, ps, key), dict(ee=ee, success=nst.success, done=nst.done,
-                                        failed=nst.failed, stage=nst.stage)
         st = jax.vmap(env.reset)(env_keys, scenes, goals)
-        k0, rng = jax.random.split(rng)
-        ps = policy.init(params, k0, st, tokens)
-        return jax.lax.scan(one_step, (st, ps, rng), jnp.arange(num_steps, dtype=jnp.int32))[1]
+        actor = rollout_lib.policy_start(policy, params, st, tokens, rng)
+        return rollout_lib.run(env, rollout_lib.policy_actor(policy, params), st, actor,
+                               num_steps, rollout_lib.record_with(record))[3]
     return rollout
 
 
@@ -133,8 +131,8 @@ def evaluate_tasks(config, checkpoints: list[str], task_names: list[str], trials
                 label = "expert"
                 traj = jax.jit(expert_rollout(env, steps))(*tr.args)
             else:
-                label, pol, params, tok, _ = resolve_policy(spec, env, replan,
-                                                            prefix_of(config))
+                r = resolve_policy(spec, env, replan, prefix_of(config))
+                label, pol, params, tok = r.label, r.policy, r.params, r.tokenizer
                 tokens = jnp.asarray(tok(tr.instructions))
                 fn = jax.jit(policy_rollout(env, pol, steps))
                 traj = fn(params, tr.env_keys, tr.scenes, tr.goals, tokens,

@@ -53,3 +53,13 @@ def written(episodes, tmp_path_factory):
     data_dir = str(tmp_path_factory.mktemp("data"))
     path = rlds.write_episodes(episodes, data_dir, splits={"train": 0.8, "val": 0.2}, seed=3)
     return data_dir, path
+
+
+@pytest.fixture(scope="module")
+def env():
+    """The default grasp world without rendering, for the physics and expert tests (a test file
+    that needs another world defines its own ``env``)."""
+    from posa_jax.sim import defaults, env as env_lib
+    cfg = defaults.sim_config()
+    cfg.render = False
+    return env_lib.GraspEnv(cfg)

@@ -1,19 +1,15 @@
-"""experiments/closed_loop_checks.py: the closed-loop numbers of diagnose_policy.py in closed
+"""posa_jax/closed_loop_checks.py: the closed-loop numbers of posa_jax.diagnose in closed
 form (gripper events, post-grasp plans, close heights), and the demos' scenes rebuilt from their
 metadata, as recorded or changed (another condition, redrawn distractors)."""
 
 import json
-import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
-import closed_loop_checks as clc  # noqa: E402
-import diagnose_policy  # noqa: E402
+from posa_jax import closed_loop_checks as clc, diagnose
 
 
 def test_gripper_events_closed_form():
@@ -239,7 +235,7 @@ def test_demo_scenes_are_rebuilt_from_metadata():
     eps = [dict(episode_metadata=m, state=state[b][None]) for b, m in enumerate(metas)]
     # 3 envs, 130 steps, no rendering: the rollout tests/test_sim_physics.py compiles (one
     # compile in the session's persistent cache serves both)
-    chunks = diagnose_policy.expert_first_chunks(env, eps, draws=2, steps=130)
+    chunks = diagnose.expert_first_chunks(env, eps, draws=2, steps=130)
     assert chunks.shape == (2, 3, 130, 7) and np.isfinite(chunks).all()
     assert np.abs(chunks[:, :, 0]).max() < 0.3   # relative to the start state (absolute: ~2)
     assert not np.allclose(chunks[0], chunks[1])   # other expert keys, other draws

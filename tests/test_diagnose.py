@@ -1,9 +1,8 @@
-"""experiments/diagnose_policy.py on the tiny checkpoint: offline chunk numbers on its demo
+"""posa_jax/diagnose.py on the tiny checkpoint: offline chunk numbers on its demo
 frames, closed-loop numbers, one JSON with provenance. Also the paper-table experiments'
 train-then-evaluate loop (experiments/paper_tables.py) on the tiny checkpoint's config, here so
 that it reuses the checkpoint fixture's compiled training program."""
 
-import importlib.util
 import json
 import pathlib
 
@@ -12,15 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def load_module():
-    spec = importlib.util.spec_from_file_location("diagnose_policy",
-                                                  ROOT / "experiments" / "diagnose_policy.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from posa_jax import diagnose
+    return diagnose
 
 
 def test_anchor_scores_closed_form():
@@ -150,12 +145,9 @@ def test_diagnose_policy_writes_offline_and_closed_loop(tiny_checkpoint, tmp_pat
 
 
 def test_first_chunk_change_on_the_tiny_checkpoint(tiny_checkpoint, tmp_path, capsys):
-    """experiments/first_chunk_change_cpu.py: its two measures in closed form, then one demo of
-    the tiny run in its scene and under held-out lighting (the tiny world has no distractors)."""
-    spec = importlib.util.spec_from_file_location(
-        "first_chunk_change_cpu", ROOT / "experiments" / "first_chunk_change_cpu.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    """notes/overfit_scenes/first_chunk_change_cpu.py: its two measures in closed form, then one
+    demo of the tiny run in its scene and under held-out lighting (the tiny world has no distractors)."""
+    from notes.overfit_scenes import first_chunk_change_cpu as mod
     a = np.zeros((2, 3, 4))
     a[0, 0] = 3.0
     b = a.copy()
@@ -230,23 +222,23 @@ def test_prefix_inpainting_keeps_the_committed_actions(tiny_checkpoint):
     actions from step ``replan_every`` on (none for the first chunk, t = 0), and a chunk
     sampled with them comes back (decoded, relative to a new state) with those p actions
     unchanged and the others sampled; all-zero weights give the plain chunk."""
-    from posa_jax import evaluate as E
+    from posa_jax import loading
     from posa_jax.data import rlds
     from posa_jax.sim.defaults import sim_config
     from posa_jax.sim.env import GraspEnv
     mod = load_module()
-    cfg, folder = E.load_checkpoint(tiny_checkpoint)
+    cfg, folder = loading.load_checkpoint(tiny_checkpoint)
     sc = sim_config()
     sc.image_size = 32
     env = GraspEnv(sc)
     with pytest.raises(ValueError, match="prefix_steps=21 must be in"):
-        E.build_learned(cfg, folder, env, 10, (21, "exp"))
+        loading.build_learned(cfg, folder, env, 10, (21, "exp"))
     with pytest.raises(ValueError, match="unknown prefix schedule 'soft'; valid: exp"):
-        E.build_learned(cfg, folder, env, 10, (8, "soft"))
+        loading.build_learned(cfg, folder, env, 10, (8, "soft"))
     # -1 (the default): all the actions left of the previous chunk
-    assert E.build_learned(cfg, folder, env, 10)[0].prefix == 20
-    assert E.build_learned(cfg, folder, env, 30, (-1, "exp"))[0].prefix == 0
-    pol, params, tok = E.build_learned(cfg, folder, env, 10, (8, "hard"))
+    assert loading.build_learned(cfg, folder, env, 10).policy.prefix == 20
+    assert loading.build_learned(cfg, folder, env, 30, (-1, "exp")).policy.prefix == 0
+    pol, params, tok = loading.build_learned(cfg, folder, env, 10, (8, "hard")).parts()
     ep = rlds.load_dataset(str(pathlib.Path(tiny_checkpoint).parent / "data"), split="train")[0]
     prev = jnp.asarray(ep["action"][None, :30])          # a "previous chunk" [1, 30, 17]
     prev = prev.at[..., -1].set(jnp.arange(30) % 3 == 0)  # binary gripper commands
@@ -274,7 +266,8 @@ def test_seeded_variants_train_evaluate_and_resume(tiny_checkpoint, tmp_path, ca
     Each seed trains in its own workdir from its own initial params, the table pools them, and
     the same call again redoes nothing (no time left, yet it returns the same cells)."""
     import argparse
-    from experiments import paper_tables, runs
+    from experiments import paper_tables
+    from posa_jax import runs
     from posa_jax.config import eval_defaults
     from tests.synthetic import tiny_run_config
     cfg = tiny_run_config(str(tmp_path / "data"))

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from posa_jax import evaluate as E
+from posa_jax import evaluate as E, loading
 from posa_jax.sim import objects, scene as scene_lib
 from posa_jax.sim.defaults import sim_config
 from posa_jax.sim.env import GraspEnv
@@ -21,7 +21,7 @@ TRIALS = 4  # episodes per training object
 @pytest.fixture(scope="module")
 def env():
     """32 px, one object slot (the target alone): the smallest rollouts to compile and run; the
-    harness is the same at any number of slots."""
+    harness is the same at any number of slots (overrides conftest's ``env``)."""
     cfg = sim_config()
     cfg.image_size, cfg.num_slots = 32, 1
     return GraspEnv(cfg)
@@ -33,8 +33,8 @@ def evaluator(env):
 
 
 def run(evaluator, env, spec):
-    label, pol, params, tok, arch = E.resolve_policy(spec, env, 10)
-    metrics, _ = evaluator.run(pol, arch, params, tok, "basic", TRIALS)
+    r = loading.resolve_policy(spec, env, 10)
+    metrics, _ = evaluator.run(r.policy, r.arch_key, r.params, r.tokenizer, "basic", TRIALS)
     return metrics
 
 
@@ -68,18 +68,21 @@ def test_eval_seeds_are_disjoint_from_generation_seeds():
         scene_lib.check_seeds([5], "eval")
 
 
-def test_wilson_interval_closed_form():
-    lo, hi = E.wilson(8, 10)
-    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
-    assert E.wilson(0, 20)[0] == 0.0 and E.wilson(20, 20)[1] == 1.0
-    for n in (3, 83, 88, 276):   # exact ends where the formula rounds (0 of 83: 3.5e-18)
-        assert E.wilson(0, n)[0] == 0.0 and E.wilson(n, n)[1] == 1.0
+def test_the_videos_show_the_evaluated_objects(env):
+    """The recorded episodes are drawn from the objects the cells are judged on (the quickstart,
+    judged on bread and carrot, once filmed a water bottle)."""
+    scenes, _, names, idx = E.video_trials(env, "basic", ("carrot", "bread"), 5)
+    assert sorted(names) == ["bread", "carrot"] and idx.tolist() == [0, 1]
+    assert sorted(np.asarray(scenes.obj_id[:, 0]).tolist()) == sorted(
+        objects.index_of(n) for n in ("bread", "carrot"))
+    _, _, names, idx = E.video_trials(env, "basic", ("carrot",), 1)
+    assert names == ["carrot"] and idx.tolist() == [0]
 
 
 def test_bad_input_is_refused_before_compiling(tmp_path, env):
     with pytest.raises(ValueError, match="valid: basic, unseen_background"):
         E.parse_conditions("basic,foggy")
-    from tests.test_policy import load_config
+    from tests.synthetic import load_config
     cfg = load_config("tiny")
     cfg.model.image_size = 64
     cfg.model.num_cameras = 1
@@ -87,10 +90,10 @@ def test_bad_input_is_refused_before_compiling(tmp_path, env):
     os.makedirs(folder)
     (folder / "config.json").write_text(cfg.to_json())
     with pytest.raises(ValueError, match="model.num_cameras: checkpoint 1 vs env 2") as err:
-        E.resolve_policy(str(tmp_path / "run"), env, 10)
+        loading.resolve_policy(str(tmp_path / "run"), env, 10)
     assert "model.image_size: checkpoint 64 vs env 32" in str(err.value)
     with pytest.raises(FileNotFoundError, match="not a trained run"):
-        E.resolve_policy(str(tmp_path), env, 10)
+        loading.resolve_policy(str(tmp_path), env, 10)
 
 
 def test_results_table_and_plots(tmp_path, evaluator, env):
@@ -109,7 +112,7 @@ def test_task_stage_table_through_the_cli(tmp_path):
     """``--tasks``: a stage table (results.json + results.md) for a policy on a task, seeds from
     the task's evaluation block; an unknown task name fails before anything compiles."""
     from posa_jax import task_eval
-    from tests.test_policy import load_config
+    from tests.synthetic import load_config
 
     cfg = load_config("quickstart")
     with pytest.raises(ValueError, match="unknown task 'stack'; valid: box_long"):

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from experiments import runs, tables
-from posa_jax.evaluate import wilson
+from posa_jax import runs, tables
+from posa_jax.stats import wilson
 
 
 def cell(k, n, steps=None, ms=None):
@@ -224,7 +224,7 @@ def test_pool_seeds_the_seed_aware_mark_and_the_seed_plot(tmp_path):
 
 
 def test_cpu_seed_plot_groups_runs_by_variant(tmp_path):
-    from experiments import plot_cpu_seeds as P
+    from notes.overfit_scenes import plot_cpu_seeds as P
     runs_ = {"posa": {}, "posa_s2": {}, "posa_s1": {}, "no_anchor_loss": {}, "wide_sigma_s1": {}}
     assert P.seed_groups(runs_) == {"posa": ["posa", "posa_s1", "posa_s2"],
                                     "no_anchor_loss": ["no_anchor_loss"],
@@ -247,7 +247,7 @@ def test_cpu_seed_plot_groups_runs_by_variant(tmp_path):
 def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     """robustness_cpu.py with every diagnosis already on disk: no rollout runs; the counts come
     from the diagnoses, pool over seeds, and the tables, JSON and plot are written."""
-    from experiments import robustness_cpu as R
+    from notes.overfit_scenes import robustness_cpu as R
 
     def diag(succ, grasped, n=8, change=None):
         return dict(commit="abc", demo_scene_change=change, demo_scenes_closed_loop=dict(

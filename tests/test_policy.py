@@ -1,24 +1,16 @@
 """PosAPolicy and the train step on the `tiny` config: compile once, overfit, ablations, errors."""
 
-import pathlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from posa_jax import anchors
-from posa_jax.config import load_config_file, validate_config
+from posa_jax.config import validate_config
 from posa_jax.models import policy as P
 from posa_jax.tokenizer import ByteTokenizer
 from posa_jax.training import init_train_state, make_optimizer, make_train_step
-from tests.synthetic import make_batch
-
-CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
-
-
-def load_config(name):
-    return load_config_file(str(CONFIGS / f"{name}.py"))
+from tests.synthetic import load_config, make_batch
 
 
 def build(config):

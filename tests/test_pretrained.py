@@ -10,7 +10,7 @@ from posa_jax.config import text_config, validate_config, vit_config
 from posa_jax.models import policy as P
 from posa_jax.pretrained import load_pretrained_into
 from posa_jax.tokenizer import make_tokenizer
-from tests.test_policy import load_config
+from tests.synthetic import load_config
 
 CLIP = "tests/fixtures/hf/clip_tiny"
 DINO = "tests/fixtures/hf/dinov2_tiny"

@@ -7,16 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from posa_jax.sim import defaults, env as env_lib, expert as expert_lib, objects, scene as sc
+from posa_jax.sim import env as env_lib, expert as expert_lib, objects, scene as sc
 
 NUM_SCENES = 16
-
-
-@pytest.fixture(scope="module")
-def env():
-    cfg = defaults.sim_config()
-    cfg.render = False
-    return env_lib.GraspEnv(cfg)
 
 
 @pytest.fixture(scope="module")

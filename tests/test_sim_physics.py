@@ -11,17 +11,10 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from posa_jax.sim import assets, defaults, env as env_lib, expert as expert_lib, scene as sc
+from posa_jax.sim import assets, expert as expert_lib, scene as sc
 
 pytestmark = pytest.mark.slow
 STEPS = 200
-
-
-@pytest.fixture(scope="module")
-def env():
-    cfg = defaults.sim_config()
-    cfg.render = False
-    return env_lib.GraspEnv(cfg)
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import pytest
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax.data import rlds
 from tests.synthetic import make_episodes
-from tests.test_policy import load_config
+from tests.synthetic import load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 40

@@ -119,7 +119,6 @@ def test_chunk_step_statistics(written, episodes):
     (where the std is above the floor), and ``decode_chunk`` inverts it; statistics without
     the entry, or for another chunk length, are refused with the fix."""
     from posa_jax import actions as actions_lib
-    from posa_jax.data import stats as stats_lib
     from posa_jax.policies import decode_chunk
     ds = rlds.load_dataset(written[0])
     stats = ds.stats
@@ -149,7 +148,7 @@ def test_chunk_step_statistics(written, episodes):
     with pytest.raises(ValueError, match="no 'relative_action_steps'.*chunk_step_stats=False"):
         make_loader(written, relative=True, chunk_steps=True, stats=no_steps)
     with pytest.raises(ValueError, match="chunks of 30 steps, the model's chunk is 20"):
-        stats_lib.require_chunk_steps(stats, 20)
+        actions_lib.require_chunk_steps(stats, 20)
     with pytest.raises(ValueError, match="needs relative=True"):
         make_loader(written, chunk_steps=True)
 

@@ -10,16 +10,17 @@ its turn is that yaw minus the hand's; with ``model.grasp_frame="hand"`` the hea
 itself.
 """
 import sys, numpy as np, jax, jax.numpy as jnp
-from posa_jax import actions as actions_lib, evaluate as E, policies
+from posa_jax import actions as actions_lib, evaluate as E, loading, policies
 from posa_jax.data import stats as stats_lib
 from posa_jax.models import policy as P
 from posa_jax.sim.env import GraspEnv
 from posa_jax.sim.expert import tcp_yaw
 from posa_jax.sim import objects
 ck = sys.argv[1]; trials = int(sys.argv[2])
-config, folder = E.load_checkpoint(ck)
-env = GraspEnv(E.sim_of(config))
-label, pol, params, tok, arch = E.resolve_policy(ck, env, 10)
+config, folder = loading.load_checkpoint(ck)
+env = GraspEnv(loading.sim_of(config))
+loaded = loading.resolve_policy(ck, env, 10)
+pol, params, tok = loaded.parts()
 base_act = pol.act
 def act(params, pstate, st, t, rng):
     ps, a, info = base_act(params, pstate, st, t, rng)

@@ -9,7 +9,7 @@ for each object, 25 grid cells x ``demos_per_cell`` demos, seeds consecutive fro
 ``first_seed`` inside the training seed range. Batches of ``batch_size`` envs run through one
 compiled rollout (lax.scan over steps, vmap over envs); failed demos are dropped. Each kept
 episode is cut at the step its success is reached and returned as a dict of numpy arrays
-(keys in ``episode_from_rollout``); ``save_episodes`` hands them to
+(keys in ``data.rollout_episodes``); ``save_episodes`` hands them to
 ``posa_jax.data.rlds.write_episodes`` (or writes one .npz per episode if that is missing).
 """
 
@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from posa_jax.data.rollout_episodes import episode_from_rollout
 from posa_jax.sim import expert as expert_lib, objects, scene as scene_lib
 from posa_jax.sim.env import GraspEnv
 
@@ -38,7 +39,7 @@ def tasks_from_config(gc, objects_list) -> list[tuple[str, int, int]]:
 def demo_scenes(prior: scene_lib.ScenePrior, seeds, targets, cells, new_distractors=None):
     """The scenes [B] of demos (seeds, target catalog ids, grid cells: [B] int), with the env
     keys [B] that reset them and the expert's keys [B]. Also how a demo's scene is rebuilt from
-    its metadata (experiments/diagnose_policy.py --demo-scenes).
+    its metadata (posa_jax/diagnose.py --demo-scenes).
 
     new_distractors: an int k >= 1 redraws each scene's distractors from the seed's key folded
     with 3 and k (``scene.sample``'s distractor_rng): the target's pose, the appearance and the
@@ -67,35 +68,6 @@ def make_batch_fn(env: GraspEnv, prior: scene_lib.ScenePrior, num_steps: int,
         return rollout(k_env, k_exp, scenes)
 
     return jax.jit(run)
-
-
-def episode_from_rollout(traj: dict, b: int, name: str, condition: str, seed: int,
-                         cell: int) -> dict | None:
-    """Episode b of a host-side traj ([T, B, ...] numpy), cut at success; None if it failed.
-
-    Keys: head_image, wrist_image uint8 [T,H,W,3]; state f32 [T,17]; ee_pos f32 [T,3];
-    gripper_closed bool [T]; cam_K f32 [T,2,3,3]; cam_pose f32 [T,2,4,4]; action f32 [T,17];
-    reward f32 [T] (1 at the last step); is_first, is_last, is_terminal bool [T];
-    language_instruction str; episode_metadata dict(object, condition, seed, grid_cell).
-    """
-    succ = traj["success"][:, b]
-    if not succ.any() or traj["failed"][:, b].any():
-        return None
-    T = int(np.argmax(succ)) + 1
-    obs = traj["obs"]
-    ep = {k: np.asarray(obs[k][:T, b]) for k in
-          ("head_image", "wrist_image", "state", "ee_pos", "gripper_closed", "cam_K",
-           "cam_pose")}
-    ep["action"] = np.asarray(traj["action"][:T, b], np.float32)
-    ep["reward"] = np.zeros(T, np.float32)
-    ep["reward"][-1] = 1.0
-    ep["is_first"] = np.arange(T) == 0
-    ep["is_last"] = np.arange(T) == T - 1
-    ep["is_terminal"] = ep["is_last"].copy()
-    ep["language_instruction"] = objects.instruction(name)
-    ep["episode_metadata"] = dict(object=name, condition=condition, seed=int(seed),
-                                  grid_cell=int(cell))
-    return ep
 
 
 def generate(config, progress: bool = True) -> tuple[list[dict], dict]:

@@ -7,7 +7,7 @@
 cycle over the task's training combinations (held-out instructions never appear), with the
 task's training seeds (``posa_jax.sim.task_trials.task_seeds``); the scripted plan expert runs in
 batches of ``batch_size``; failed demos are dropped; kept ones are cut at success and have
-the grasp demos' keys (``generate.episode_from_rollout``; ``episode_metadata`` {object,
+the grasp demos' keys (``data.rollout_episodes``; ``episode_metadata`` {object,
 condition = the task's name, seed, grid_cell = -1}: the RLDS schema's keys, side and end are in
 the instruction) plus per-step ``stage`` [T, NS] (in memory; the RLDS writer keeps its schema).
 Their gripper signal has one close/open pair per plan segment, so the anchor targets switch
@@ -21,7 +21,7 @@ import time
 import jax
 import numpy as np
 
-from posa_jax.data import generate as gen
+from posa_jax.data.rollout_episodes import episode_from_rollout
 from posa_jax.sim import task_trials
 from posa_jax.sim.task_env import TaskEnv
 
@@ -44,7 +44,7 @@ def generate_task(config, task: str, progress: bool = True) -> tuple[list[dict],
         for b in range(min(B, n - start)):
             k = start + b
             obj = trials.combos[k][0]
-            ep = gen.episode_from_rollout(traj, b, obj, task, int(trials.seeds[k]), -1)
+            ep = episode_from_rollout(traj, b, obj, task, int(trials.seeds[k]), -1)
             if ep is None:
                 continue
             ep["stage"] = np.asarray(traj["stage"][: len(ep["action"]), b])

@@ -40,7 +40,6 @@ import numpy as np
 
 from posa_jax import actions as actions_lib
 
-STD_FLOOR = 1e-3
 FORMAT = 1
 FIELDS = ("mean", "std", "min", "max", "q01", "q99")
 
@@ -58,7 +57,7 @@ def array_stats(x: np.ndarray) -> dict[str, list]:
 
 
 def compute_stats(episodes: Sequence[Mapping[str, Any]], split: str = "train",
-                  std_floor: float = STD_FLOOR, chunk: int = 30) -> dict:
+                  std_floor: float = actions_lib.STD_FLOOR, chunk: int = 30) -> dict:
     """Statistics of ``state`` [T, S] and ``action`` [T, A] over all steps of ``episodes``,
     and of the ``chunk``-step relative action chunks (``posa_jax.actions``)."""
     states = [np.asarray(episodes[i]["state"]) for i in range(len(episodes))]
@@ -119,41 +118,9 @@ def validate_stats(stats: Mapping[str, Any], where: str = "stats") -> None:
             raise ValueError(f"{where}: {key!r} fields have different widths {sorted(widths)}")
 
 
-def require_relative(stats: Mapping[str, Any], where: str = "the dataset") -> None:
-    """ValueError unless ``stats`` holds ``relative_action`` (model.relative_actions=True)."""
-    if "relative_action" not in stats:
-        raise ValueError(f"{where} has no 'relative_action' statistics (written by "
-                         f"posa_jax.data.rlds.write_episodes since relative action chunks "
-                         f"exist); re-generate the dataset, or train with "
-                         f"--config.model.relative_actions=False")
-
-
-def require_chunk_steps(stats: Mapping[str, Any], chunk: int,
-                        where: str = "the dataset") -> None:
-    """ValueError unless ``stats`` holds ``relative_action_steps`` for ``chunk`` offsets
-    (``config.model.chunk_step_stats=True``)."""
-    require_relative(stats, where)
-    entry = stats.get("relative_action_steps")
-    if entry is None:
-        raise ValueError(f"{where} has no 'relative_action_steps' statistics (per chunk step; "
-                         f"written by posa_jax.data.rlds.write_episodes since they exist); "
-                         f"re-generate the dataset, or train with "
-                         f"--config.model.chunk_step_stats=False")
-    if len(entry["mean"]) != chunk:
-        raise ValueError(f"{where}'s 'relative_action_steps' statistics cover chunks of "
-                         f"{len(entry['mean'])} steps, the model's chunk is {chunk}; "
-                         f"re-generate the statistics with chunk={chunk}")
-
-
 def scale(stats: Mapping[str, Any], key: str) -> np.ndarray:
     """The divisor ``normalize`` uses for ``key``: max(std, std_floor), float32 [D] ([K, D])."""
-    return _mean_scale(stats[key], stats.get("std_floor", STD_FLOOR))[1]
-
-
-def _mean_scale(entry: Mapping[str, Any], std_floor: float) -> tuple[np.ndarray, np.ndarray]:
-    mean = np.asarray(entry["mean"], np.float32)
-    scale = np.maximum(np.asarray(entry["std"], np.float32), np.float32(std_floor))
-    return mean, scale
+    return actions_lib.mean_scale(stats[key], stats.get("std_floor", actions_lib.STD_FLOOR))[1]
 
 
 def normalize(x, stats: Mapping[str, Any], key: str):
@@ -163,14 +130,14 @@ def normalize(x, stats: Mapping[str, Any], key: str):
     Plain arithmetic, so x may be a numpy or a jax array; the result has x's array type and
     float32 for float32 input.
     """
-    mean, scale = _mean_scale(stats[key], stats.get("std_floor", STD_FLOOR))
+    mean, scale = actions_lib.mean_scale(stats[key], stats.get("std_floor", actions_lib.STD_FLOOR))
     _check_width(x, mean, key)
     return (x - mean) / scale
 
 
 def unnormalize(x, stats: Mapping[str, Any], key: str):
     """Inverse of ``normalize``: x * max(std, floor) + mean; x [..., D] (or [..., K, D])."""
-    mean, scale = _mean_scale(stats[key], stats.get("std_floor", STD_FLOOR))
+    mean, scale = actions_lib.mean_scale(stats[key], stats.get("std_floor", actions_lib.STD_FLOOR))
     _check_width(x, mean, key)
     return x * scale + mean
 

@@ -216,19 +216,18 @@ class PosAPolicy(nn.Module):
         self.camera_embed = self.param("camera_embed", nn.initializers.normal(0.02),
                                        (m.num_cameras, w))
         q_c = self.num_queries * m.num_cameras
-        global_tokens = 1 + int(m.get("state_token", True)) + q_c * int(
-            m.get("keypoints", False)) + int(m.get("oracle", False)) + int(
-            m.get("grasp_head", False))  # all but the visual ones
+        global_tokens = (1 + int(m.state_token) + q_c * int(m.keypoints) + int(m.oracle)
+                         + int(m.grasp_head))  # all but the visual ones
         self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk, dtype=self.dtype,
                                     global_tokens=global_tokens, **m.flow)
-        if m.get("keypoints", False):
+        if m.keypoints:
             self.keypoint_proj = nn.Dense(w, dtype=self.dtype)
             self.keypoint_embed = self.param("keypoint_embed", nn.initializers.normal(0.02),
                                              (self.num_queries * m.num_cameras, w))
-        if m.get("oracle", False):
+        if m.oracle:
             self.oracle_proj = nn.Dense(w, dtype=self.dtype)
-        if m.get("grasp_head", False):
-            self.grasp_head = GraspHead(m.get("grasp_hidden", 128), dtype=self.dtype)
+        if m.grasp_head:
+            self.grasp_head = GraspHead(m.grasp_hidden, dtype=self.dtype)
             self.grasp_proj = nn.Dense(w, dtype=self.dtype)
         self.log_tau = self.param("log_tau", nn.initializers.constant(lo.log_tau_init), ())
 
@@ -260,12 +259,12 @@ class PosAPolicy(nn.Module):
         logits = self.anchor_head(queries, f_i)
         weights = combine_maps(jax.nn.sigmoid(logits), m.refine)
         weights = resize_maps(weights, self.clip_grid, self.visual_grid)
-        if m.get("refine_stop_gradient", False):
+        if m.refine_stop_gradient:
             weights = jax.lax.stop_gradient(weights)
-        weights = gate_maps(weights, m.get("refine_gate", "soft"), m.get("refine_threshold", 0.5))
+        weights = gate_maps(weights, m.refine_gate, m.refine_threshold)
         if m.vision_backbone == "dino":
             x = normalize_images(flat, IMAGENET_MEAN, IMAGENET_STD)
-            if m.get("refine_mask_input", False):
+            if m.refine_mask_input:
                 x = mask_patches(x, weights.reshape(b * c, -1), m.dino.patch_size)
             f_v = self.dino(x)["patch_tokens"]
             f_v = f_v.reshape(b, c, *f_v.shape[1:])
@@ -291,20 +290,20 @@ class PosAPolicy(nn.Module):
         m = self.config.model
         vis = self.visual_proj(enc["refined"]) + self.camera_embed[None, :, None].astype(
             self.dtype)
-        if m.get("position_code", False):  # fixed, unit scale, after the gate: M cannot erase it
+        if m.position_code:  # fixed, unit scale, after the gate: M cannot erase it
             vis = vis + position_code(self.visual_grid, vis.shape[-1])[None, None].astype(
                 vis.dtype)
         b = vis.shape[0]
         vis = vis.reshape(b, -1, vis.shape[-1])
         parts = [vis, self.text_proj(enc["f_x"])[:, None].astype(vis.dtype)]
-        if m.get("state_token", True):
+        if m.state_token:
             parts.append(self.state_proj(state.astype(jnp.float32))[:, None].astype(vis.dtype))
-        if m.get("keypoints", False):
+        if m.keypoints:
             # read off the supervised maps; the anchor loss alone shapes them (stop-gradient)
             kp = keypoints(jax.lax.stop_gradient(enc["anchor_logits"]), self.clip_grid)
             q, c = kp.shape[1], kp.shape[2]
             parts_kp = [kp, jnp.sin(jnp.pi * kp[..., :2]), jnp.cos(jnp.pi * kp[..., :2])]
-            if m.get("keypoints_3d", False):
+            if m.keypoints_3d:
                 if cams is None:
                     raise ValueError("config.model.keypoints_3d=True needs the cameras: "
                                      "'cam_K' [B, C, 3, 3] and 'cam_pose' [B, C, 4, 4]")
@@ -315,23 +314,23 @@ class PosAPolicy(nn.Module):
                 parts_kp += [pts[:, :, :c, :2], tri]
             code = jnp.concatenate(parts_kp, -1).reshape(b, q * c, -1)     # [B, Q*C, F]
             parts.append((self.keypoint_proj(code) + self.keypoint_embed[None]).astype(vis.dtype))
-        if m.get("oracle", False):
+        if m.oracle:
             if grasp_pose is None:
                 raise ValueError("config.model.oracle=True needs the privileged 'grasp_pose' "
                                  "[B, 5] input (the target's grasp point in metres, then "
                                  "cos and sin of twice its grasp yaw)")
             g = grasp_units(grasp_pose.astype(jnp.float32))
-            g = jnp.concatenate([g[:, :3], g[:, 3:] * float(m.get("oracle_yaw", True))], -1)
+            g = jnp.concatenate([g[:, :3], g[:, 3:] * float(m.oracle_yaw)], -1)
             parts.append(self.oracle_proj(g)[:, None].astype(vis.dtype))
-        if m.get("grasp_head", False):
+        if m.grasp_head:
             if hand_yaw is None:
                 raise ValueError("config.model.grasp_head=True needs 'hand_yaw' [B], the TCP's "
                                  "top-down yaw (the loader and LearnedPolicy provide it)")
             hand_yaw = hand_yaw.astype(jnp.float32)
             enc["grasp_pred"] = self._grasp(enc, hand_yaw)
-            hand_frame = m.get("grasp_frame", "world") == "hand"
+            hand_frame = m.grasp_frame == "hand"
             g = jax.lax.stop_gradient(enc["grasp_pred"])
-            if not deterministic and m.get("grasp_teacher", False):
+            if not deterministic and m.grasp_teacher:
                 # teacher forcing: in training the flow reads the demo's own grasp (in the
                 # head's frame, with the noise below), at inference the head's prediction
                 if grasp_pose is None:
@@ -355,7 +354,7 @@ class PosAPolicy(nn.Module):
         flow does not learn to trust the head more than held-out scenes allow (the head fits
         its training scenes better than new ones)."""
         m = self.config.model
-        sp, sy = float(m.get("grasp_noise_m", 0.0)), float(m.get("grasp_noise_rad", 0.0))
+        sp, sy = float(m.grasp_noise_m), float(m.grasp_noise_rad)
         if sp <= 0 and sy <= 0:
             return g
         k1, k2 = jax.random.split(self.make_rng("dropout"))
@@ -369,7 +368,7 @@ class PosAPolicy(nn.Module):
         moments and the hand's yaw [B] -> the world grasp [B, 5]."""
         logits = jax.lax.stop_gradient(enc["anchor_logits"][:, 0]).astype(jnp.float32)
         c_all = logits.shape[1]
-        sel = list(self.config.model.get("grasp_cameras", ())) or list(range(c_all))
+        sel = list(self.config.model.grasp_cameras) or list(range(c_all))
         logits = logits[:, sel]                             # the cameras the head reads
         p = jax.nn.softmax(logits, axis=-1)                                      # [B, C, N]
         xs, ys = patch_centres(self.clip_grid)
@@ -391,7 +390,7 @@ class PosAPolicy(nn.Module):
             pooled.append(pool(pd, enc["visual_patches"][:, sel]))
         pooled = jnp.concatenate([x.astype(jnp.float32) for x in pooled], -1)
         hand = jnp.stack([jnp.cos(2 * hand_yaw), jnp.sin(2 * hand_yaw)], -1)
-        if self.config.model.get("grasp_frame", "world") in ("hand", "scene"):
+        if self.config.model.grasp_frame in ("hand", "scene"):
             hand = jnp.zeros_like(hand)   # read off the images alone
         return self.grasp_head(pooled, moments, hand)
 
@@ -438,7 +437,7 @@ class PosAPolicy(nn.Module):
         logits = enc["anchor_logits"].astype(jnp.float32)
         focal = losses.focal_loss_with_logits(logits, maps, mask=valid[..., None],
                                               gamma=lo.focal_gamma,
-                                              reduction=lo.get("focal_reduction", "mean"))
+                                              reduction=lo.focal_reduction)
 
         f_i = enc["clip_patches"].astype(jnp.float32).reshape(b, c * n, -1)
         v_obj, obj_ok = anchors.positive_mean(f_i, maps[:, 0].reshape(b, c * n),
@@ -451,10 +450,10 @@ class PosAPolicy(nn.Module):
         else:
             v_end, end_ok = jnp.zeros_like(v_obj), jnp.zeros_like(obj_ok)
             f_e = jnp.zeros_like(f_x[0])
-        kp_loss = self.keypoint_loss(logits, batch, q) if lo.get("keypoint_weight", 0.0) > 0 \
+        kp_loss = self.keypoint_loss(logits, batch, q) if lo.keypoint_weight > 0 \
             else jnp.zeros(())
         target = batch.get("grasp_pose")
-        if "grasp_pred" in enc and m.get("grasp_frame", "world") == "hand":
+        if "grasp_pred" in enc and m.grasp_frame == "hand":
             target = relative_grasp(target, batch["hand_yaw"])
         grasp = grasp_errors(enc["grasp_pred"], target, ORACLE_CENTER,
                              ORACLE_SCALE) if "grasp_pred" in enc else {}
@@ -513,11 +512,11 @@ def required_keys(config, keys) -> tuple[str, ...]:
     the grasp head learns from it (``config.model.grasp_head``, training keys only), plus the
     cameras when ``config.model.keypoints_3d`` lifts the keypoints."""
     m = config.model
-    extra = (("grasp_pose",) if m.get("oracle", False) else ()) + (
-        ("cam_K", "cam_pose") if m.get("keypoints", False) and m.get("keypoints_3d", False)
-        else ()) + (("hand_yaw",) if m.get("grasp_head", False) else ())
-    keep = {"grasp_pose": m.get("oracle", False) or m.get("grasp_head", False),
-            "hand_yaw": m.get("grasp_head", False)}
+    extra = (("grasp_pose",) if m.oracle else ()) + (
+        ("cam_K", "cam_pose") if m.keypoints and m.keypoints_3d
+        else ()) + (("hand_yaw",) if m.grasp_head else ())
+    keep = {"grasp_pose": m.oracle or m.grasp_head,
+            "hand_yaw": m.grasp_head}
     keys = tuple(k for k in keys if keep.get(k, True))
     return keys + tuple(k for k in extra if k not in keys)
 
@@ -589,7 +588,7 @@ def init_params(model: PosAPolicy, rng: jax.Array, batch_size: int = 1):
     state = jnp.zeros((batch_size, sym["S"]), jnp.float32)
     x = jnp.zeros((batch_size, sym["T"], sym["A"]), jnp.float32)
     tau = jnp.zeros((batch_size,), jnp.float32)
-    grasp = jnp.zeros((batch_size, 5), jnp.float32) if model.config.model.get("oracle", False) \
+    grasp = jnp.zeros((batch_size, 5), jnp.float32) if model.config.model.oracle \
         else None
     cams = (jnp.broadcast_to(jnp.eye(3) * jnp.array([sym["H"], sym["H"], 1.0]),
                              (batch_size, sym["C"], 3, 3)),
@@ -618,9 +617,9 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
     contrastive = terms["contrastive"] if lo.use_contrastive else jnp.zeros(())
     anchor = losses.anchor_loss(terms["focal"], contrastive, lo.alpha) if lo.use_anchor_loss \
         else jnp.zeros(())
-    anchor = anchor + lo.get("keypoint_weight", 0.0) * terms["keypoint"]
+    anchor = anchor + lo.keypoint_weight * terms["keypoint"]
     loss = losses.total_loss(action_weight * terms["action"], anchor, lo.lam) + \
-        lo.get("grasp_weight", 0.0) * terms["grasp"]
+        lo.grasp_weight * terms["grasp"]
     metrics = dict(terms, anchor=anchor, loss=loss)
     return loss, metrics
 
@@ -647,7 +646,7 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, actions_lib.chunk_width(m)),
                            jnp.float32)
 
-    cache_memory = cache_memory and not m.flow.get("adaln", False)  # adaLN reads obs tokens
+    cache_memory = cache_memory and not m.flow.adaln  # adaLN reads obs tokens
     memory = model.apply(variables, obs_tokens, method=PosAPolicy.flow_memory) \
         if cache_memory else None
 

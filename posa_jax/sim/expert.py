@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from posa_jax.sim import assets
+from posa_jax.sim import assets, rollout as rollout_lib
 from posa_jax.sim.env import GraspEnv, EnvState, rot6d
 
 APPROACH, ALIGN, DESCEND, CLOSE, LIFT = range(5)
@@ -206,7 +206,7 @@ def make_rollout(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool =
     failed, phase, obj_pos [T,B,S,3], state [T,B,17] (the robot state the action was computed
     from, as obs' state, also without the cameras)).
 
-    One lax.scan over steps, vmap over envs; jit the result. Recorded obs at step t are the
+    One lax.scan over steps (``sim.rollout``), vmap over envs; jit the result. Recorded obs at step t are the
     observation the action at step t was computed from.
     """
     go_on = make_rollout_from(env, expert, num_steps, with_obs)
@@ -222,22 +222,19 @@ def make_rollout_from(env: GraspEnv, expert: Expert, num_steps: int, with_obs: b
     [B] int32) -> (final EnvState, traj) as ``make_rollout``. ``phase`` overrides the phase
     ``Expert.init`` starts in (APPROACH); e.g. LIFT for a hand already closed on the object
     (``posa_jax.recovery``)."""
-    def one_step(carry, _):
-        st, est = carry
+    def record(st, act, nst, est, t):
         obs = jax.vmap(env.observe)(st) if with_obs else {}
-        act, est = jax.vmap(expert.act)(est, st)
-        nst = jax.vmap(env.step)(st, act)
         state = obs["state"] if with_obs else jax.vmap(lambda s: env.proprio(s.data)[0])(st)
-        rec = dict(obs=obs, action=act, success=nst.success, done=st.done,
-                   failed=nst.failed, phase=est.phase,
-                   obj_pos=nst.data.xpos[:, env.ids.obj_body], state=state)
-        return (nst, est), rec
+        return dict(obs=obs, action=act, success=nst.success, done=st.done,
+                    failed=nst.failed, phase=est.phase,
+                    obj_pos=nst.data.xpos[:, env.ids.obj_body], state=state)
 
     def rollout(states, expert_keys, phase=None):
         est = jax.vmap(expert.init)(expert_keys, states)
         if phase is not None:
             est = est.replace(phase=jnp.asarray(phase, jnp.int32))
-        (st, est), traj = jax.lax.scan(one_step, (states, est), None, length=num_steps)
+        st, _, _, traj = rollout_lib.run(env, rollout_lib.expert_actor(expert), states, est,
+                                         num_steps, rollout_lib.record_with(record))
         return st, traj
 
     return rollout

@@ -22,7 +22,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from posa_jax.sim import tasks
+from posa_jax.sim import rollout as rollout_lib, tasks
 from posa_jax.sim.env import rot6d
 from posa_jax.sim.expert import Expert, _fold, _yaw_of_quat, topdown_rot
 from posa_jax.sim.task_env import TaskEnv, TaskState
@@ -179,20 +179,17 @@ def make_rollout(env: TaskEnv, expert: PlanExpert, num_steps: int, with_obs: boo
     """fn(env_keys [B,2], expert_keys [B,2], scenes [B], goals [B]) -> (final TaskState, traj
     of [T, B, ...]: obs (if with_obs), action, success, done, failed, stage [T,B,NS], phase,
     seg, obj_pos [T,B,S,3]). jit the result."""
-    def one_step(carry, _):
-        st, est = carry
+    def record(st, act, nst, est, t):
         obs = jax.vmap(env.observe)(st) if with_obs else {}
-        act, est = jax.vmap(expert.act)(est, st)
-        nst = jax.vmap(env.step)(st, act)
-        rec = dict(obs=obs, action=act, success=nst.success, done=st.done, failed=nst.failed,
-                   stage=nst.stage, phase=est.phase, seg=est.seg,
-                   obj_pos=nst.data.xpos[:, env.ids.obj_body])
-        return (nst, est), rec
+        return dict(obs=obs, action=act, success=nst.success, done=st.done, failed=nst.failed,
+                    stage=nst.stage, phase=est.phase, seg=est.seg,
+                    obj_pos=nst.data.xpos[:, env.ids.obj_body])
 
     def rollout(env_keys, expert_keys, scenes, goals):
         st = jax.vmap(env.reset)(env_keys, scenes, goals)
         est = jax.vmap(expert.init)(expert_keys, st)
-        (st, est), traj = jax.lax.scan(one_step, (st, est), None, length=num_steps)
+        st, _, _, traj = rollout_lib.run(env, rollout_lib.expert_actor(expert), st, est,
+                                         num_steps, rollout_lib.record_with(record))
         return st, traj
 
     return rollout

@@ -1,6 +1,6 @@
 """What reaches the flow transformer when the distractors around a training scene's target move.
 
-    python experiments/first_chunk_change_cpu.py --runs runs --data-dir runs/overfit_data \
+    python -m notes.overfit_scenes.first_chunk_change_cpu --runs runs --data-dir runs/overfit_data \
         --names t1_posa,t1_hard_gate_rel [--change new_distractors] [--episodes 23] [--out F]
 
 For each run and each of its training demos: the first frame of the demo's own scene and of the
@@ -25,7 +25,7 @@ A hard gate hides the rest of the image only from the flow transformer: the DINO
 keeps are computed by attention over every patch, so a change anywhere can reach them, unless
 ``refine_mask_input`` blanks DINOv2's input outside the cut too. Then a demo whose kept set and
 kept pixels stay the same gets exactly the same first chunk.
-Writes JSON (``--out``, default ``experiments/results/first_chunk_change_cpu.json``).
+Writes JSON (``--out``, default ``notes/overfit_scenes/first_chunk_change_cpu.json``).
 """
 
 from __future__ import annotations
@@ -35,8 +35,6 @@ import json
 import os
 import sys
 
-sys.path[:0] = [os.path.dirname(os.path.abspath(__file__)),
-                os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
 
 import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
 
@@ -44,14 +42,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from closed_loop_checks import demo_trials  # noqa: E402
-from diagnose_policy import JOINTS, _first_images  # noqa: E402
-from posa_jax import evaluate as E  # noqa: E402
+from posa_jax.closed_loop_checks import demo_trials  # noqa: E402
+from posa_jax.diagnose import JOINTS, first_images  # noqa: E402
+from posa_jax import loading  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
 from posa_jax.models.policy import PosAPolicy, gate_maps  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.sim.env import GraspEnv  # noqa: E402
-from robustness_cpu import CHANGES  # noqa: E402
+from notes.overfit_scenes.robustness_cpu import CHANGES  # noqa: E402
 
 CHANGED = [c for c in CHANGES if c != "training_scene"]   # the changes to compare against
 
@@ -89,12 +87,12 @@ def jaccard(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
-    cfg, folder = E.load_checkpoint(run_dir)
-    env = GraspEnv(E.sim_of(cfg))
-    pol, params, tok = E.build_learned(cfg, folder, env, 10, E.prefix_of(cfg))
+    cfg, folder = loading.load_checkpoint(run_dir)
+    env = GraspEnv(loading.sim_of(cfg))
+    pol, params, tok = loading.build_learned(cfg, folder, env, 10, loading.prefix_of(cfg)).parts()
     ds = rlds.load_dataset(data_dir, cfg.data.name, "train")
     eps = [ds[i] for i in range(min(episodes, len(ds)))]
-    render = _first_images(env)
+    render = first_images(env)
     trials = [demo_trials(env, eps, **kw) for kw in ({}, change)]   # (scenes, keys, names)
     views = [np.asarray(render(keys, scenes)) for scenes, keys, _ in trials]
     encode = jax.jit(lambda im, t: pol.model.apply({"params": params}, im, t,
@@ -145,7 +143,7 @@ def main(argv=None) -> int:
                     help=f"one of {', '.join(CHANGED)}")
     ap.add_argument("--episodes", type=int, default=23, help="training demos")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
-                                                  "results", "first_chunk_change_cpu.json"))
+                                                  "first_chunk_change_cpu.json"))
     a = ap.parse_args(argv)
     if a.change not in CHANGED:
         ap.error(f"--change {a.change!r}; valid: {', '.join(CHANGED)}")

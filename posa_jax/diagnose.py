@@ -1,6 +1,6 @@
 """Why does a policy fail closed loop? Offline chunk quality on demo frames and closed-loop motion.
 
-    python experiments/diagnose_policy.py --checkpoint runs/grasp --data-dir runs/data \
+    python -m posa_jax.diagnose --checkpoint runs/grasp --data-dir runs/data \
         [--split val] [--episodes 5] [--scenes 4] [--out experiments/results/diagnose.json]
 
 Offline, for frames t = 0, 15, 30, ... of the first ``--episodes`` episodes of a split: the sampled
@@ -24,7 +24,7 @@ The gripper: offline, how many steps late each chunk puts the close command near
 (``gripper_timing``); closed loop, how many episodes close, grasp (fingers stopped by the object)
 and open again after grasping, and whether those reopenings come with a new chunk (``gripper``),
 and in the demos' scenes how high the first close came against the demo's (``close_height``).
-Writes JSON (with provenance). The closed-loop functions live in ``closed_loop_checks.py``;
+Writes JSON (with provenance). The closed-loop functions live in ``posa_jax.closed_loop_checks``;
 ``--prefix-steps`` / ``--prefix-schedule`` set the policy's chunk inpainting
 (``policies.LearnedPolicy``) and ``--draws`` rolls each scene out with several flow-noise draws;
 ``--closed-loop-only`` skips the checks on demo frames (to compare such settings on one
@@ -38,30 +38,27 @@ import argparse
 import functools
 import json
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import posa_jax  # noqa: E402,F401  (XLA CPU flag before jax)
+import posa_jax  # noqa: F401  (XLA CPU flag before jax)
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from posa_jax import actions as actions_lib  # noqa: E402
-from posa_jax import anchors as anchors_lib  # noqa: E402
-from posa_jax import evaluate as E  # noqa: E402
-from posa_jax import policies  # noqa: E402
-from posa_jax.data import windows  # noqa: E402
-from posa_jax.models.policy import combine_maps  # noqa: E402
-from posa_jax.data import rlds  # noqa: E402
-from posa_jax.provenance import provenance  # noqa: E402
-from posa_jax.sim import expert as expert_lib, scene as scene_lib  # noqa: E402
-from posa_jax.sim.env import GraspEnv  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from closed_loop_checks import (close_heights, closed_loop,  # noqa: E402,F401
-                                demo_hold_opening, demo_trials, gripper_events,
-                                post_grasp_plans, tcp_height_fn, tcp_position_fn)
+from posa_jax import actions as actions_lib
+from posa_jax import anchors as anchors_lib
+from posa_jax import evaluate as E
+from posa_jax import loading
+from posa_jax import policies
+from posa_jax.data import windows
+from posa_jax.models.policy import combine_maps
+from posa_jax.data import rlds
+from posa_jax.provenance import provenance
+from posa_jax.sim import expert as expert_lib, scene as scene_lib
+from posa_jax.sim.env import GraspEnv
+from posa_jax.closed_loop_checks import (close_heights, closed_loop,  # noqa: F401
+                                         demo_hold_opening, demo_trials, gripper_events,
+                                         post_grasp_plans, tcp_height_fn, tcp_position_fn)
 
 JOINTS = slice(9, 16)  # joint targets in the 17-D action
 
@@ -294,7 +291,7 @@ def anchor_quality(pol, fn, tok, episodes, refine: str) -> dict:
 
 
 @functools.lru_cache(maxsize=None)
-def _first_images(env):
+def first_images(env):
     """jit fn(env keys [B], scenes [B]) -> the images [B, 2, H, W, 3] right after reset."""
     return jax.jit(lambda k, s: policies.observe_batch(env, jax.vmap(env.reset)(k, s))["images"])
 
@@ -305,7 +302,7 @@ def first_frame_anchors(env, pol, fn, tok, trials, episodes) -> dict:
     which hold while the target stays where the demo had it (the grasp point, the home pose):
     does the task map still find the target among new distractors or in another look?"""
     scenes, keys = trials[:2]
-    imgs = np.asarray(_first_images(env)(keys, scenes))   # [B, 2, H, W, 3]
+    imgs = np.asarray(first_images(env)(keys, scenes))   # [B, 2, H, W, 3]
     firsts = [dict(ep, head_image=imgs[b, :1], wrist_image=imgs[b, 1:], action=ep["action"][:1])
               for b, ep in enumerate(episodes)]
     return anchor_quality(pol, fn, tok, firsts, pol.model.config.model.refine)
@@ -429,13 +426,13 @@ def main(argv=None):
     if (a.demo_condition or a.new_distractors) and not a.demo_scenes:
         ap.error("--demo-condition and --new-distractors change the demos' scenes: add "
                  "--demo-scenes")
-    cfg, folder = E.load_checkpoint(a.checkpoint)
-    env = GraspEnv(E.sim_of(cfg))
+    cfg, folder = loading.load_checkpoint(a.checkpoint)
+    env = GraspEnv(loading.sim_of(cfg))
     replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
-    steps, schedule = E.prefix_of(cfg)
+    steps, schedule = loading.prefix_of(cfg)
     prefix = (steps if a.prefix_steps is None else a.prefix_steps,
               a.prefix_schedule or schedule)
-    pol, params, tok = E.build_learned(cfg, folder, env, replan, prefix)
+    pol, params, tok = loading.build_learned(cfg, folder, env, replan, prefix).parts()
     pol.flow_steps = a.flow_steps or None
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
@@ -458,7 +455,7 @@ def main(argv=None):
         out["demo_scenes_closed_loop"] = closed_loop(env, pol, params, tok, trials, eps, a.draws)
         out["demo_scenes_anchors"] = first_frame_anchors(env, pol, fn, tok, trials, eps)
     if a.scenes > 0 and not a.no_expert:
-        expert = E.resolve_policy("expert", env, replan)[1]
+        expert = loading.resolve_policy("expert", env, replan).policy
         out["expert_closed_loop"] = closed_loop(env, expert, None, tok, trials)
     print(json.dumps({k: out[k] for k in ("closed_loop", "demo_scenes_closed_loop",
                                           "expert_closed_loop")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 
-from posa_jax.evaluate import wilson
+from posa_jax.stats import wilson
 
 SIG_MARK = "*"
 

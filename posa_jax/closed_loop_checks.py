@@ -1,7 +1,7 @@
-"""The closed-loop half of ``diagnose_policy.py``: rollouts of a policy in evaluation scenes or
+"""The closed-loop half of ``posa_jax.diagnose``: rollouts of a policy in evaluation scenes or
 in the demos' own (rebuilt from their metadata), with motion, grasp-point and gripper numbers.
 
-    from closed_loop_checks import closed_loop, demo_trials
+    from posa_jax.closed_loop_checks import closed_loop, demo_trials
     closed_loop(env, policy, params, tokenizer, demo_trials(env, episodes), episodes)
 """
 

@@ -1,13 +1,13 @@
 """How robust the CPU seed runs are in their own training scenes, changed around the target:
 distractors redrawn, held-out background, held-out lighting, held-out distractor objects.
 
-    python experiments/robustness_cpu.py --runs runs --data-dir runs/overfit_data \
+    python -m notes.overfit_scenes.robustness_cpu --runs runs --data-dir runs/overfit_data \
         [--prefix t1_] [--variants posa,uniform,no_anchor_loss] [--seeds 0,1,2] [--changes all]
 
 The CPU policies score 0% in unseen evaluation scenes, so the paper's conditions cannot tell
 them apart there. Here each run is rolled out in the scenes of its training demos (23 demos x 4
 flow-noise draws by default) with one thing changed and the target where the demo had it
-(``diagnose_policy.py --demo-scenes`` with ``--new-distractors`` / ``--demo-condition``). The
+(``posa_jax.diagnose --demo-scenes`` with ``--new-distractors`` / ``--demo-condition``). The
 run ``<runs>/<prefix><variant>`` is seed 0 and ``<prefix><variant>_s<k>`` seed k, as
 ``paper_tables.py`` names them. A diagnosis whose JSON (``<run>_<change>.json`` beside the run)
 exists is not run again, so the command resumes. It then writes ``<out>.json``, ``<out>.md``
@@ -15,7 +15,7 @@ and ``<out>.png``: per variant and change, pooled over the seeds with their rang
 against the first variant by the seed-aware rule of ``tables.mark_vs``), the episodes that
 grasped and succeeded, where the first close came (at the target or at a distractor:
 ``close_nearest``), and how often the task map's peak in the first frame lies on the grasp
-point (``diagnose_policy.first_frame_anchors``, recorded by the diagnosis; the uniform
+point (``posa_jax.diagnose.first_frame_anchors``, recorded by the diagnosis; the uniform
 baseline's maps are untrained and unused, a reference for chance).
 
 ``--reference <earlier output>.json`` puts the variants of an earlier output first, from its
@@ -33,10 +33,9 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:0] = [HERE, os.path.dirname(HERE)]
 
-import runs as runs_lib  # noqa: E402
-import tables  # noqa: E402
+from posa_jax import runs as runs_lib  # noqa: E402
+from posa_jax import tables  # noqa: E402
 from posa_jax import viz  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 
@@ -55,7 +54,7 @@ TASK_HITS = "task map on the grasp point at t = 0"
 
 
 def counts(diag: dict) -> dict:
-    """{measure: (count, episodes)} of one diagnose_policy JSON's demo-scene closed loop."""
+    """{measure: (count, episodes)} of one ``posa_jax.diagnose`` JSON's demo-scene closed loop."""
     loop = diag["demo_scenes_closed_loop"]
     n = int(loop["episodes"])
     out = {"success": (round(loop["success_rate"] * n), n),
@@ -84,7 +83,7 @@ def cells(diags: dict, groups: dict, changes, measure: str) -> dict:
 
 
 def cli_args(change: dict) -> list:
-    """``demo_trials`` keywords -> the ``diagnose_policy.py`` arguments that ask for them."""
+    """``demo_trials`` keywords -> the ``posa_jax.diagnose`` arguments that ask for them."""
     return ((["--demo-condition", change["condition"]] if "condition" in change else [])
             + (["--new-distractors", str(change["new_distractors"])]
                if "new_distractors" in change else []))
@@ -92,8 +91,8 @@ def cli_args(change: dict) -> list:
 
 def diagnose(run_dir: str, data_dir: str, change: dict, out: str, episodes: int,
              draws: int) -> float:
-    """One ``diagnose_policy.py`` closed loop in the run's demo scenes; returns its seconds."""
-    cmd = [sys.executable, os.path.join(HERE, "diagnose_policy.py"), "--checkpoint", run_dir,
+    """One ``posa_jax.diagnose`` closed loop in the run's demo scenes; returns its seconds."""
+    cmd = [sys.executable, "-m", "posa_jax.diagnose", "--checkpoint", run_dir,
            "--data-dir", data_dir, "--split", "train", "--episodes", str(episodes),
            "--scenes", "0", "--demo-scenes", "--draws", str(draws), "--closed-loop-only",
            *cli_args(change), "--out", out]
@@ -101,7 +100,7 @@ def diagnose(run_dir: str, data_dir: str, change: dict, out: str, episodes: int,
     with open(os.path.splitext(out)[0] + ".log", "w") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
     if rc:
-        raise SystemExit(f"diagnose_policy failed (rc {rc}) for {run_dir}: see "
+        raise SystemExit(f"posa_jax.diagnose failed (rc {rc}) for {run_dir}: see "
                          f"{os.path.splitext(out)[0]}.log")
     return time.time() - t0
 
@@ -204,7 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=4, help="flow-noise draws per demo scene")
     ap.add_argument("--reference", default=None,
                     help="an earlier output .json whose variants come first (module docstring)")
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "robustness_cpu"))
+    ap.add_argument("--out", default=os.path.join(HERE, "robustness_cpu"))
     a = ap.parse_args(argv)
     changes = list(CHANGES) if a.changes == "all" else a.changes.split(",")
     bad = [c for c in changes if c not in CHANGES]

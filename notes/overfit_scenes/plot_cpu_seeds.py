@@ -1,7 +1,7 @@
 """The CPU seed comparison as a picture: per-seed success and lifted-after-the-grasp rates of
 each variant with their 95% intervals, against the rates pooled over the variant's seeds.
 
-    python experiments/plot_cpu_seeds.py [--results experiments/results/posa_vs_uniform_cpu.json]
+    python -m notes.overfit_scenes.plot_cpu_seeds [--results notes/overfit_scenes/posa_vs_uniform_cpu.json]
 
 Reads the results file's ``runs`` (``<variant>``, ``<variant>_s1``, ... are one variant's
 training seeds) and writes ``<results stem>_seeds.png`` beside it (``--out`` elsewhere).
@@ -16,12 +16,11 @@ import re
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:0] = [HERE, os.path.dirname(HERE)]
 
-import tables  # noqa: E402
+from posa_jax import tables  # noqa: E402
 from posa_jax import viz  # noqa: E402
 
-DEFAULT = os.path.join(HERE, "results", "posa_vs_uniform_cpu.json")
+DEFAULT = os.path.join(HERE, "posa_vs_uniform_cpu.json")
 MEASURES = {"success": ("successes", "episodes"), "lifted after the grasp":
             ("lifted_after_grasp", "grasped")}
 

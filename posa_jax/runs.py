@@ -20,16 +20,12 @@ import copy
 import json
 import math
 import os
-import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
+import posa_jax  # noqa: F401  (XLA CPU flag before JAX starts)
+from posa_jax.config import load_config_file
 
-import posa_jax  # noqa: E402,F401  (XLA CPU flag before JAX starts)
-from posa_jax.config import load_config_file  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 QUICK_CONFIG = os.path.join(ROOT, "configs", "quickstart.py")
 GPU_CONFIG = os.path.join(ROOT, "configs", "sim_grasp.py")
