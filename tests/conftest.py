@@ -63,3 +63,18 @@ def env():
     cfg = defaults.sim_config()
     cfg.render = False
     return env_lib.GraspEnv(cfg)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With POSA_TEST_TIMELINE=FILE, one JSON line per test (worker, test, start, end: setup,
+    call and teardown together), to see how the two CI workers share the suite."""
+    import json
+    import time
+    t0 = time.time()
+    yield
+    path = os.environ.get("POSA_TEST_TIMELINE")
+    if path:
+        with open(path, "a") as f:
+            f.write(json.dumps(dict(worker=os.environ.get("PYTEST_XDIST_WORKER", "main"),
+                                    test=item.nodeid, start=t0, end=time.time())) + "\n")
