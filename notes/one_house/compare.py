@@ -1,6 +1,6 @@
 """Did a refactor change behaviour? Two quickstart runs (before, after) compared field by field.
 
-    python -m notes.one_house.compare BEFORE_WORKDIR AFTER_WORKDIR [--out F.json]
+    python -m notes.one_house.compare BEFORE_WORKDIR AFTER_WORKDIR [--out F.json] [--labels A,B]
 
 Each workdir is one ``python -m posa_jax.quickstart`` run. Compared: the demos (how many were
 kept, the dataset's statistics), the training losses at every logged step, and every
@@ -42,10 +42,13 @@ def main(argv=None) -> int:
     ap.add_argument("before")
     ap.add_argument("after")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--labels", default=None, help="BEFORE,AFTER names for the JSON (default: "
+                    "the paths), e.g. the commits")
     a = ap.parse_args(argv)
     b, c = load(a.before), load(a.after)
     same = {k: b[k] == c[k] for k in ("kept", "stats", "history", "cells")}
-    out = dict(before=a.before, after=a.after, identical=same, all_identical=all(same.values()),
+    labels = a.labels.split(",") if a.labels else [a.before, a.after]
+    out = dict(before=labels[0], after=labels[1], identical=same, all_identical=all(same.values()),
                logged_rows=len(c["history"]),
                last_train_loss=[[r["loss"] for r in h["history"] if "loss" in r][-1]
                                 for h in (b, c)],
