@@ -18,12 +18,8 @@ W=${WORK:-runs/gpu_grasp}      # workdir; its data/ and the logs (results/) stay
 R=$W/results/gpu_grasp
 mkdir -p "$R" "$OUT"
 A=${CONFIG_ARGS:-}             # --config.* overrides for every step (a small smoke run on a CPU)
-t0=$(date +%s)
-stamp() { echo "[gpu_grasp +$(( $(date +%s) - t0 ))s] $*" | tee -a "$R/timeline.log"; }
-left() { echo $(( ${BUDGET:-560} - ($(date +%s) - t0) )); }
-pack() { for f in "$R"/*.log; do [ -f "$f" ] && tr '\r' '\n' < "$f" > "$f.txt" && mv "$f.txt" "$f"; done
-         cp "$R/timeline.log" "$OUT/"
-         tar -C "$W/results" -czf "$OUT/gpu_grasp.tgz.part" gpu_grasp && mv "$OUT/gpu_grasp.tgz.part" "$OUT/gpu_grasp.tgz"; }
+NAME=gpu_grasp
+source experiments/gpu_stages.sh   # stamp, left, pack
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>&1
 git rev-parse HEAD > "$R/commit.txt" 2>/dev/null || true
 git status --short > "$R/dirty.txt" 2>/dev/null || true

@@ -26,12 +26,8 @@ declare -A VARIANT=(
   # maps, the keypoints and the grasp head's pooling see untrained anchor logits
   [uniform]="--config.model.refine=none --config.loss.use_anchor_loss=False --config.loss.keypoint_weight=0.0"
 )
-t0=$(date +%s)
-stamp() { echo "[gpu_seeds +$(( $(date +%s) - t0 ))s] $*" | tee -a "$R/timeline.log"; }
-left() { echo $(( ${BUDGET:-560} - ($(date +%s) - t0) )); }
-pack() { for f in "$R"/*.log; do [ -f "$f" ] && tr '\r' '\n' < "$f" > "$f.txt" && mv "$f.txt" "$f"; done
-         cp "$R/timeline.log" "$OUT/"
-         tar -C "$W/results" -czf "$OUT/gpu_seeds.tgz.part" gpu_seeds && mv "$OUT/gpu_seeds.tgz.part" "$OUT/gpu_seeds.tgz"; }
+NAME=gpu_seeds
+source experiments/gpu_stages.sh   # stamp, left, pack
 compgen -G "$W/data/*/*/episodes.json" > /dev/null \
   || { stamp "no data under $W/data: run experiments/gpu_grasp.sh on this machine first"; pack; exit 1; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>&1
