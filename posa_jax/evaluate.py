@@ -76,9 +76,8 @@ def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False
 
     def rollout(params, env_keys, scenes, tokens, rng):
         st = jax.vmap(env.reset)(env_keys, scenes)
-        actor = rollout_lib.policy_start(policy, params, st, tokens, rng)
-        return rollout_lib.run(env, rollout_lib.policy_actor(policy, params), st, actor,
-                               num_steps, rollout_lib.record_with(record))[3]
+        return rollout_lib.run_policy(env, policy, params, st, tokens, rng, num_steps,
+                                      rollout_lib.record_with(record))[3]
 
     return rollout
 

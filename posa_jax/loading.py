@@ -30,15 +30,13 @@ from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
 @dataclasses.dataclass
 class Loaded:
     """A policy ready to roll out. ``arch_key``: policies with the same key share one compiled
-    rollout (the model, the losses and the prefix); ``config`` is the run's saved config (None
-    for the expert and the random policy)."""
+    rollout (the model, the losses and the prefix)."""
 
     label: str
     policy: Any
     params: Any
     tokenizer: Any
     arch_key: str
-    config: ml_collections.ConfigDict | None = None
 
     def parts(self) -> tuple[Any, Any, Any]:
         """(policy, params, tokenizer): what a rollout takes."""
@@ -79,9 +77,9 @@ def check_env_compatible(config, env: GraspEnv, path: str) -> None:
 
 
 def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
-                  prefix: tuple[int, str] | None = None, label: str = "") -> Loaded:
-    """The ``LearnedPolicy`` of an export folder; ``prefix`` (steps, schedule) of its chunk
-    inpainting, default ``eval_defaults``'s; ``label`` default: the run's folder name."""
+                  prefix: tuple[int, str] | None = None) -> Loaded:
+    """The ``LearnedPolicy`` of an export folder, labelled with its run's folder name;
+    ``prefix`` (steps, schedule) of its chunk inpainting, default ``eval_defaults``'s."""
     prefix = prefix or prefix_of({})
     tokenizer = make_tokenizer(config)
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
@@ -91,8 +89,8 @@ def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
                                  prefix_schedule=prefix[1])
     arch = json.dumps(ckpt_lib.config_to_dict(config)["model"], sort_keys=True) + \
         json.dumps(config.loss.to_dict(), sort_keys=True, default=str) + f"prefix={prefix}"
-    label = label or os.path.basename(os.path.normpath(folder.replace("/export", "")))
-    return Loaded(label, pol, params, tokenizer, arch, config)
+    label = os.path.basename(os.path.normpath(folder.replace("/export", "")))
+    return Loaded(label, pol, params, tokenizer, arch)
 
 
 def prefix_of(config) -> tuple[int, str]:
@@ -114,5 +112,4 @@ def resolve_policy(spec: str, env: GraspEnv, replan_every: int,
         return Loaded(spec, pol, None, ByteTokenizer(), spec)
     config, folder = load_checkpoint(spec)
     check_env_compatible(config, env, spec)
-    label = os.path.basename(os.path.normpath(spec.replace("/export", ""))) or spec
-    return build_learned(config, folder, env, replan_every, prefix, label)
+    return build_learned(config, folder, env, replan_every, prefix)

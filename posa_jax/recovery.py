@@ -80,11 +80,10 @@ def make_branch_rollout(env: GraspEnv, policy, timeout: int, hold: float = 0.01)
 
     def rollout(params, env_keys, scenes, tokens, rng):
         st = jax.vmap(env.reset)(env_keys, scenes)
-        actor = rollout_lib.policy_start(policy, params, st, tokens, rng)
         zi = jnp.zeros((tokens.shape[0],), jnp.int32)
         memo = (st, zi, zi - 1, zi, zi)
-        _, _, memo, _ = rollout_lib.run(env, rollout_lib.policy_actor(policy, params), st,
-                                        actor, timeout, track, memo)
+        _, _, memo, _ = rollout_lib.run_policy(env, policy, params, st, tokens, rng, timeout,
+                                               track, memo)
         br, kind, at = memo[:3]
         br = br.replace(t=jnp.zeros_like(br.t), hold=jnp.zeros_like(br.hold))
         return br, kind, jnp.where(kind == NONE, -1, at)

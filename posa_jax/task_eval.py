@@ -47,9 +47,8 @@ def policy_rollout(env: TaskEnv, policy, num_steps: int):
 
     def rollout(params, env_keys, scenes, goals, tokens, rng):
         st = jax.vmap(env.reset)(env_keys, scenes, goals)
-        actor = rollout_lib.policy_start(policy, params, st, tokens, rng)
-        return rollout_lib.run(env, rollout_lib.policy_actor(policy, params), st, actor,
-                               num_steps, rollout_lib.record_with(record))[3]
+        return rollout_lib.run_policy(env, policy, params, st, tokens, rng, num_steps,
+                                      rollout_lib.record_with(record))[3]
     return rollout
 
 

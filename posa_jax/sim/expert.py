@@ -206,8 +206,8 @@ def make_rollout(env: GraspEnv, expert: Expert, num_steps: int, with_obs: bool =
     failed, phase, obj_pos [T,B,S,3], state [T,B,17] (the robot state the action was computed
     from, as obs' state, also without the cameras)).
 
-    One lax.scan over steps (``sim.rollout``), vmap over envs; jit the result. Recorded obs at step t are the
-    observation the action at step t was computed from.
+    One lax.scan over steps (``sim.rollout``), vmap over envs; jit the result. Recorded obs at
+    step t are the observation the action at step t was computed from.
     """
     go_on = make_rollout_from(env, expert, num_steps, with_obs)
 

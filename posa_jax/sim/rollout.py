@@ -13,8 +13,8 @@ step t are the states the action was computed from, ``next_states`` the states a
 
 Users: the scripted experts (``sim.expert``, ``sim.expert_multi``), demo generation through
 them, the closed-loop evaluation (``posa_jax.evaluate``), the task evaluation
-(``posa_jax.task_eval``) and the recovery demos (``posa_jax.recovery``); ``policy_actor``
-turns the ``posa_jax.policies`` contract into an actor for the last three.
+(``posa_jax.task_eval``) and the recovery demos (``posa_jax.recovery``); ``run_policy`` runs
+a policy of the ``posa_jax.policies`` contract for the last three.
 """
 
 from __future__ import annotations
@@ -47,22 +47,20 @@ def record_with(fn: Callable) -> Callable:
     return lambda memo, *args: (memo, fn(*args))
 
 
-def policy_actor(policy, params) -> Callable:
-    """``act`` of a ``posa_jax.policies`` policy, whose actor is (policy state, key): each step
-    splits the key and calls ``policy.act(params, state, states, t, key)``."""
-    def act(actor, states, t):
+def run_policy(env, policy, params, states, tokens, rng, num_steps: int,
+               record: Callable | None = None, memo: Any = None):
+    """``run`` with a ``posa_jax.policies`` policy as the actor: its state starts as
+    ``policy.init(params, k0, states, tokens)`` (k0 split off ``rng`` first), and each step
+    splits the rest of the key and calls ``policy.act(params, state, states, t, key)``."""
+    def act(actor, st, t):
         ps, key = actor
         key, k = jax.random.split(key)
-        ps, action, info = policy.act(params, ps, states, t, k)
+        ps, action, info = policy.act(params, ps, st, t, k)
         return (ps, key), action, info
-    return act
 
-
-def policy_start(policy, params, states, tokens, rng):
-    """The actor a policy starts from: (``policy.init(params, k0, states, tokens)``, the rest
-    of ``rng``), k0 split off first."""
     k0, rng = jax.random.split(rng)
-    return policy.init(params, k0, states, tokens), rng
+    actor = (policy.init(params, k0, states, tokens), rng)
+    return run(env, act, states, actor, num_steps, record, memo)
 
 
 def expert_actor(expert) -> Callable:
