@@ -34,6 +34,7 @@ import posa_jax  # noqa: E402,F401
 from posa_jax import compile_cache  # noqa: E402
 from posa_jax.config import validate_config  # noqa: E402
 from posa_jax.data import rlds  # noqa: E402
+from posa_jax.jit import nn_jit  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
@@ -113,8 +114,8 @@ def bench(args, overrides: list[str]):
     tx = make_optimizer(cfg.optim, params)
     state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl))
     result["init_train_state_s"] = time.perf_counter() - t0
-    step_fn = jax.jit(make_train_step(model, cfg, tx), in_shardings=(repl, data_sh),
-                      out_shardings=(repl, repl), donate_argnums=0)
+    step_fn = nn_jit(make_train_step(model, cfg, tx), in_shardings=(repl, data_sh),
+                     out_shardings=(repl, repl), donate_argnums=0)
     it = iter(loader)
     batch = shard_batch(next(it), data_sh)
     log(f"train state built ({result['init_train_state_s']:.1f} s), first batch on the device")

@@ -78,15 +78,15 @@ def cross_attention(model, params, inputs: dict, rng, steps: int) -> np.ndarray:
 
 def attention_panel(ckpt: str, condition: str = "basic", seed: int = 0) -> dict:
     """Everything one row pair of Figure 3 needs for one checkpoint."""
-    from posa_jax import evaluate, loading, policies
+    from posa_jax import loading, policies
     from posa_jax.data import stats as stats_lib
-    from posa_jax.sim import objects
+    from posa_jax.sim import grasp_trials, objects
     from posa_jax.sim.env import GraspEnv
     config, folder = loading.load_checkpoint(ckpt)
     env = GraspEnv(loading.sim_of(config))
     pol, params, tok = loading.build_learned(config, folder, env, 10).parts()
     targets = tuple(config.get("eval", {}).get("objects", ())) or None  # trained objects
-    scenes, keys, names, _ = evaluate.make_trials(env, condition, 1, targets or None)
+    scenes, keys, names, _ = grasp_trials.make_trials(env, condition, 1, targets or None)
     st = jax.vmap(env.reset)(keys[:1], jax.tree.map(lambda x: x[:1], scenes))
     obs = policies.observe_batch(env, st)
     tokens = jnp.asarray(tok([objects.instruction(names[0])]))

@@ -265,7 +265,7 @@ def close_heights(grip, ee_z, plan, replan: int, tcp_height, demos, success=None
 
 
 def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> dict:
-    """Rollouts from ``trials`` = (scenes, env keys, object names) of ``E.make_trials`` or
+    """Rollouts from ``trials`` = (scenes, env keys, object names) of ``sim.grasp_trials.make_trials`` or
     ``demo_trials``, each scene ``draws`` times in one batch (another flow noise each). With
     ``demos`` (the episodes of ``demo_trials``) also how far the end effector is from the
     demo's at control steps 5, 10, 30 and 60 (m, mean), and

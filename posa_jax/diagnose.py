@@ -47,14 +47,14 @@ import numpy as np
 
 from posa_jax import actions as actions_lib
 from posa_jax import anchors as anchors_lib
-from posa_jax import evaluate as E
 from posa_jax import loading
 from posa_jax import policies
 from posa_jax.data import windows
+from posa_jax.jit import nn_jit
 from posa_jax.models.policy import combine_maps
 from posa_jax.data import rlds
 from posa_jax.provenance import provenance
-from posa_jax.sim import expert as expert_lib, scene as scene_lib
+from posa_jax.sim import expert as expert_lib, grasp_trials, scene as scene_lib
 from posa_jax.sim.env import GraspEnv
 from posa_jax.closed_loop_checks import (close_heights, closed_loop,  # noqa: F401
                                          demo_hold_opening, demo_trials, gripper_events,
@@ -65,7 +65,7 @@ JOINTS = slice(9, 16)  # joint targets in the 17-D action
 
 def chunk_fn(pol, params):
     """One compiled ``pol.chunk`` (chunk and anchor maps) shared by the offline checks."""
-    return jax.jit(lambda o, t, r: pol.chunk(params, o, t, r))
+    return nn_jit(lambda o, t, r: pol.chunk(params, o, t, r))
 
 
 
@@ -446,7 +446,7 @@ def main(argv=None):
     if not a.closed_loop_only:
         out.update(offline_checks(env, fn, pol, cfg, tok, eps, a.samples, a.expert_draws))
     if a.scenes > 0:
-        trials = E.make_trials(env, "basic", a.scenes, targets)
+        trials = grasp_trials.make_trials(env, "basic", a.scenes, targets)
         out["closed_loop"] = closed_loop(env, pol, params, tok, trials, draws=a.draws)
     if a.demo_scenes:  # the demos' own scenes: can it redo what it was trained on?
         change = dict(condition=a.demo_condition, new_distractors=a.new_distractors or None)

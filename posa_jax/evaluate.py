@@ -19,7 +19,6 @@ Checkpoints with the same architecture share one compiled rollout.
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import time
@@ -33,7 +32,9 @@ from posa_jax.loading import prefix_of, resolve_policy
 from posa_jax.provenance import provenance
 from posa_jax.sim import objects, rollout as rollout_lib, scene as scene_lib
 from posa_jax.sim.env import GraspEnv
+from posa_jax.sim.grasp_trials import make_trials, video_trials
 from posa_jax.sim.expert import Expert, tcp_yaw, yaw_gap
+from posa_jax.jit import nn_jit
 from posa_jax.stats import wilson
 
 REVERSAL_DEADBAND = 0.002  # m per control step
@@ -45,12 +46,6 @@ def parse_conditions(text: str) -> list[str]:
     if bad or not names:
         raise ValueError(f"unknown condition(s) {bad}; valid: {', '.join(scene_lib.CONDITIONS)}")
     return names
-
-
-def eval_seeds(condition: str, n: int) -> np.ndarray:
-    """Held-out seeds, a separate block of 10^5 per condition."""
-    lo = scene_lib.EVAL_SEEDS[0] + scene_lib.CONDITIONS.index(condition) * 100_000
-    return scene_lib.check_seeds(lo + np.arange(n), "eval")
 
 
 # ----------------------------------------------------------------------------- rollout
@@ -130,30 +125,17 @@ def summarize(m: dict, infer_ms: float, seconds: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- sweep
-def make_trials(env: GraspEnv, condition: str, trials: int, targets=None):
-    """Scenes for ``trials`` episodes per target object of ``condition`` (held-out seeds).
-    ``targets``: object names (default: the condition's; ignored for unseen_objects, whose
-    targets are the held-out set)."""
-    if condition == "unseen_objects" or not targets:
-        targets = None
-    prior = scene_lib.make_prior(condition, num_slots=int(env.cfg.num_slots),
-                                 disk_radius=float(env.cfg.disk_radius), targets=targets)
-    ids = np.repeat(np.asarray(prior.targets, np.int32), trials)
-    seeds = eval_seeds(condition, ids.size)
-    keys = jax.vmap(scene_lib.seed_key)(jnp.asarray(seeds))
-    scenes = _sampler(prior)(keys, ids)
-    env_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-    names = [objects.NAMES[i] for i in ids]
-    return scenes, env_keys, names, seeds
-
-
-@functools.lru_cache(maxsize=None)
-def _sampler(prior: scene_lib.ScenePrior):
-    return jax.jit(jax.vmap(lambda k, t: scene_lib.sample(k, prior, t)))
-
-
 def _take(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _take_episodes(traj, idx):
+    """Episodes ``idx`` of a [T, B, ...] trajectory."""
+    return jax.tree.map(lambda x: x[:, idx], traj)
+
+
+# what make_rollout records without ``record_obs`` (the metrics read these)
+TRAJ_KEYS = ("ee", "dist", "yaw_err", "grip", "opening", "success", "done", "failed")
 
 
 class Evaluator:
@@ -171,24 +153,33 @@ class Evaluator:
         return self._compiled[k]
 
     def run(self, policy, arch_key, params, tokenizer, condition: str, trials: int, seed=0,
-            targets=None):
+            targets=None, keep_frames=()):
+        """(per-episode metrics, seconds). ``keep_frames``: episode indices whose images and
+        policy info are recorded on the way (``metrics["frames"]``, the trajectories of those
+        episodes alone, [T, len(keep_frames), ...]), so a video needs no rollout of its own."""
         scenes, env_keys, names, seeds = make_trials(self.env, condition, trials, targets)
         tokens = jnp.asarray(tokenizer([objects.instruction(n) for n in names]))
         n = len(names)
         bsz = min(self.max_batch, n) if self.max_batch else n
-        fn = self.rollout_for(arch_key, policy)
-        parts, t0 = [], time.time()
+        keep_frames = [int(i) for i in keep_frames]
+        fn = self.rollout_for(arch_key, policy, record_obs=bool(keep_frames))
+        parts, frames, t0 = [], [], time.time()
         for start in range(0, n, bsz):
             idx = np.arange(start, start + bsz) % n  # pad the last batch by wrapping around
             traj = fn(params, _take(env_keys, idx), _take(scenes, idx), tokens[idx],
                       jax.random.PRNGKey(seed + start))
-            traj = jax.device_get(traj)
             keep = min(bsz, n - start)
+            mine = [i - start for i in keep_frames if start <= i < start + keep]
+            if mine:
+                frames.append(jax.device_get(_take_episodes(traj, np.asarray(mine))))
+            traj = jax.device_get({k: v for k, v in traj.items() if k in TRAJ_KEYS})
             parts.append(jax.tree.map(lambda x: x[:, :keep], traj))
         traj = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
         metrics = episode_metrics(traj)
         metrics["objects"] = np.asarray(names)
         metrics["seeds"] = seeds
+        if frames:
+            metrics["frames"] = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *frames)
         return metrics, time.time() - t0
 
 
@@ -197,11 +188,17 @@ def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) ->
     if not isinstance(policy, policies.LearnedPolicy):
         return None
     scenes, env_keys, names, _ = make_trials(env, "basic", 1)
-    st = jax.vmap(env.reset)(_take(env_keys, np.arange(1)), _take(scenes, np.arange(1)))
-    obs = policies.observe_batch(env, st)
     tokens = jnp.asarray(tokenizer([objects.instruction(names[0])]))
-    grasp = policy.init(params, jax.random.PRNGKey(0), st, tokens)["grasp"]
-    fn = jax.jit(lambda p, o, t, r, g: policy.chunk(p, o, t, r, grasp=g)[0])
+
+    @jax.jit  # one program: run eagerly, the reset and the render cost about a minute on a CPU
+    def start(params, env_keys, scenes, tokens):
+        st = jax.vmap(env.reset)(env_keys, scenes)
+        return (policies.observe_batch(env, st),
+                policy.init(params, jax.random.PRNGKey(0), st, tokens)["grasp"])
+
+    obs, grasp = start(params, _take(env_keys, np.arange(1)), _take(scenes, np.arange(1)),
+                       tokens)
+    fn = nn_jit(lambda p, o, t, r, g: policy.chunk(p, o, t, r, grasp=g)[0])
     jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(0), grasp))
     times = []
     for i in range(repeats):
@@ -211,11 +208,17 @@ def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) ->
     return float(np.median(times))
 
 
-def video_trials(env: GraspEnv, condition: str, targets, n: int):
-    """(scenes, env keys, object names, indices [n]) of the recorded episodes: one held-out
-    scene per evaluated object (``targets``, as the cells are judged), the first ``n``."""
-    scenes, env_keys, names, _ = make_trials(env, condition, 1, tuple(targets) or None)
-    return scenes, env_keys, names, np.arange(min(n, len(names)))
+# recording a batch's frames on the way costs T x B x cameras x H x W x 3 bytes on the device
+INLINE_FRAMES_BYTES = 1 << 30
+
+
+def _frames_fit(env: GraspEnv, evaluator: Evaluator, trials: int) -> bool:
+    """Whether a rollout batch's frames (its two cameras at every step) fit
+    ``INLINE_FRAMES_BYTES``; without ``max_batch`` the batch is bounded by every object's
+    ``trials``."""
+    size = int(env.cfg.image_size)
+    batch = evaluator.max_batch or trials * len(objects.NAMES)
+    return evaluator.num_steps * batch * 2 * size * size * 3 <= INLINE_FRAMES_BYTES
 
 
 def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
@@ -241,25 +244,33 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
                              seeds=f"EVAL_SEEDS block per condition from "
                                    f"{scene_lib.EVAL_SEEDS[0]}"),
                    policies={})
-    per_episode = {}
     for r in resolved:
         label, pol, params, tok, arch = r.label, r.policy, r.params, r.tokenizer, r.arch_key
         cells = {}
         ms = inference_ms(pol, params, env, tok)
-        for cond in conditions:
+        filmed = videos and isinstance(pol, policies.LearnedPolicy)
+        inline = filmed and _frames_fit(env, evaluator, trials)
+        for i, cond in enumerate(conditions):
+            # the video's episodes are recorded in the first condition's own rollout when
+            # their frames fit (one compiled rollout less), else by a rollout of their own below
+            keep = [k * trials for k in range(videos)] if inline and i == 0 else ()
             m, secs = evaluator.run(pol, arch, params, tok, cond, trials,
-                                    targets=tuple(ev.objects) or None)
+                                    targets=tuple(ev.objects) or None, keep_frames=keep)
+            if "frames" in m:
+                from posa_jax import viz
+                kept = [k for k in keep if k < len(m["objects"])]
+                viz.write_videos(m.pop("frames"), os.path.join(output, "videos"), label,
+                                 list(m["objects"]), np.asarray(kept))
             cells[cond] = summarize(m, ms, secs)
             cells[cond]["inference_ms_per_call"] = ms
             if ms is not None:
                 cells[cond]["inference_ms_per_action"] = ms / int(ev.replan_every)
-            per_episode[(label, cond)] = m
             print(f"[eval] {label:>12s} {cond:>18s}: {100 * cells[cond]['success_rate']:5.1f}% "
                   f"of {cells[cond]['trials']} ({secs:.1f} s; " + ", ".join(
                       f"{o} {v['successes']}/{v['trials']}"
                       for o, v in cells[cond]["per_object"].items()) + ")", flush=True)
         results["policies"][label] = cells
-        if videos and isinstance(pol, policies.LearnedPolicy):
+        if filmed and not inline:
             from posa_jax import viz
             rec = evaluator.rollout_for(arch, pol, record_obs=True)
             scenes, env_keys, names, idx = video_trials(env, conditions[0], ev.objects, videos)

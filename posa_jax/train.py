@@ -30,6 +30,7 @@ from posa_jax import compile_cache
 from posa_jax.config import validate_config
 from posa_jax.data import rlds
 from posa_jax.data.windows import WindowLoader
+from posa_jax.jit import nn_jit
 from posa_jax.models import policy as policy_lib
 from posa_jax.tokenizer import make_tokenizer
 from posa_jax.training import init_train_state, make_optimizer, make_train_step
@@ -54,8 +55,8 @@ def initial_state(params, tx, seed: int, sharding: NamedSharding, ema: bool = Fa
     """The step-0 TrainState, placed with ``sharding``. One compiled program: built eagerly,
     each of the optimizer state's hundreds of leaves costs a dispatch and, on a GPU, a small
     compile of its own."""
-    return jax.jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(seed), ema),
-                   out_shardings=sharding)(params)
+    return nn_jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(seed), ema),
+                  out_shardings=sharding)(params)
 
 
 def resolve_epochs(config, windows: int, batch_size: int) -> None:
@@ -74,7 +75,7 @@ def resolve_epochs(config, windows: int, batch_size: int) -> None:
 def build_model_and_params(config, tokenizer):
     """The policy, its random (or pretrained, see ``posa_jax.weights``) params."""
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
-    params = jax.jit(lambda r: policy_lib.init_params(model, r))(jax.random.key(config.seed))
+    params = nn_jit(lambda r: policy_lib.init_params(model, r))(jax.random.key(config.seed))
     if config.pretrained.clip or config.pretrained.dino:
         from posa_jax.pretrained import load_pretrained_into
         params = load_pretrained_into(params, config)
@@ -146,7 +147,7 @@ def make_val_loss(model):
         loss, metrics = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
         return loss, {k: metrics[k] for k in VAL_METRICS if k in metrics}
 
-    return jax.jit(_val, static_argnums=2)
+    return nn_jit(_val, static_argnums=2)
 
 
 def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> tuple[float, dict]:
@@ -200,8 +201,8 @@ def _train(config, workdir: str, progress: bool) -> dict:
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
     state = initial_state(params, tx, config.seed, repl,
                           ema=float(config.train.get("ema_decay", 0.0)) > 0)
-    step_fn = jax.jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
-                      out_shardings=(repl, repl), donate_argnums=0)
+    step_fn = nn_jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
+                     out_shardings=(repl, repl), donate_argnums=0)
 
     eval_fn = make_val_loss(model)
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from posa_jax import evaluate as E, loading
-from posa_jax.sim import objects, scene as scene_lib
+from posa_jax.sim import grasp_trials, objects, scene as scene_lib
 from posa_jax.sim.defaults import sim_config
 from posa_jax.sim.env import GraspEnv
 
@@ -60,9 +60,9 @@ def test_eval_seeds_are_disjoint_from_generation_seeds():
     lo, hi = scene_lib.TRAIN_SEEDS
     assert min(gen) >= lo and max(gen) < hi
     for cond in scene_lib.CONDITIONS:
-        ev = E.eval_seeds(cond, 1000)
+        ev = grasp_trials.eval_seeds(cond, 1000)
         assert not set(ev.tolist()) & set(range(lo, hi))
-    blocks = [set(E.eval_seeds(c, 500).tolist()) for c in scene_lib.CONDITIONS]
+    blocks = [set(grasp_trials.eval_seeds(c, 500).tolist()) for c in scene_lib.CONDITIONS]
     assert sum(len(b) for b in blocks) == len(set().union(*blocks))
     with pytest.raises(ValueError, match="eval seeds must lie"):
         scene_lib.check_seeds([5], "eval")
@@ -71,11 +71,11 @@ def test_eval_seeds_are_disjoint_from_generation_seeds():
 def test_the_videos_show_the_evaluated_objects(env):
     """The recorded episodes are drawn from the objects the cells are judged on (the quickstart,
     judged on bread and carrot, once filmed a water bottle)."""
-    scenes, _, names, idx = E.video_trials(env, "basic", ("carrot", "bread"), 5)
+    scenes, _, names, idx = grasp_trials.video_trials(env, "basic", ("carrot", "bread"), 5)
     assert sorted(names) == ["bread", "carrot"] and idx.tolist() == [0, 1]
     assert sorted(np.asarray(scenes.obj_id[:, 0]).tolist()) == sorted(
         objects.index_of(n) for n in ("bread", "carrot"))
-    _, _, names, idx = E.video_trials(env, "basic", ("carrot",), 1)
+    _, _, names, idx = grasp_trials.video_trials(env, "basic", ("carrot",), 1)
     assert names == ["carrot"] and idx.tolist() == [0]
 
 

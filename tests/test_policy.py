@@ -9,6 +9,7 @@ from posa_jax import anchors
 from posa_jax.config import validate_config
 from posa_jax.models import policy as P
 from posa_jax.tokenizer import ByteTokenizer
+from posa_jax.jit import nn_jit
 from posa_jax.training import init_train_state, make_optimizer, make_train_step
 from tests.synthetic import load_config, make_batch
 
@@ -41,7 +42,7 @@ def tree_abs_max(tree):
 def test_overfit_compiles_once_and_anchor_peaks_on_target(tiny):
     config, model, params, batch = tiny
     tx = make_optimizer(config.optim, params)
-    step = jax.jit(make_train_step(model, config, tx))
+    step = nn_jit(make_train_step(model, config, tx))
     state = init_train_state(params, tx, jax.random.key(0))
     losses = []
     for _ in range(200):
@@ -205,8 +206,8 @@ def test_bf16_compute_and_sampling(tiny):
     loss, _ = P.compute_loss(model, params, batch, jax.random.key(0))
     assert np.isfinite(float(loss))
     obs = {k: batch[k][:2] for k in P.OBS_KEYS}
-    acts = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))(params, obs,
-                                                                    jax.random.key(3))
+    acts = nn_jit(lambda p, o, r: P.sample_actions(model, p, o, r))(params, obs,
+                                                                   jax.random.key(3))
     assert acts.shape == (2, 30, 17) and bool(jnp.isfinite(acts).all())
 
 
@@ -350,7 +351,7 @@ def test_grasp_head_predicts_the_grasp_and_feeds_the_flow(tiny):
     b = dict(batch, grasp_pose=jnp.asarray(grasp, jnp.float32),
              hand_yaw=jnp.asarray(rng.uniform(-np.pi, np.pi, 8), jnp.float32))
 
-    @jax.jit
+    @nn_jit
     def terms(p):
         """The grasp loss and the gradients of the action and the grasp losses (one compile)."""
         def term(name):

@@ -15,7 +15,7 @@ from posa_jax.data import stats as stats_lib
 from posa_jax.models import policy as P
 from posa_jax.sim.env import GraspEnv
 from posa_jax.sim.expert import tcp_yaw
-from posa_jax.sim import objects
+from posa_jax.sim import grasp_trials, objects
 ck = sys.argv[1]; trials = int(sys.argv[2])
 config, folder = loading.load_checkpoint(ck)
 env = GraspEnv(loading.sim_of(config))
@@ -35,7 +35,7 @@ def act(params, pstate, st, t, rng):
     return ps, a, dict(gp_pred=enc["grasp_pred"], gp_true=point, yaw_true=yaw, yaw_hand=tcp_yaw(hand))
 pol.act = act
 ev = E.Evaluator(env, env.cfg.episode_length, 48)
-scenes, keys, names, seeds = E.make_trials(env, "basic", trials, ("bread", "carrot"))
+scenes, keys, names, seeds = grasp_trials.make_trials(env, "basic", trials, ("bread", "carrot"))
 tokens = jnp.asarray(tok([objects.instruction(n) for n in names]))
 fn = jax.jit(E.make_rollout(env, pol, env.cfg.episode_length, True))
 traj = jax.device_get(fn(params, keys, scenes, tokens, jax.random.PRNGKey(0)))
