@@ -2,14 +2,16 @@
 
     python -m posa_jax.quickstart --config configs/quickstart.py --workdir runs/quickstart
 
-100 demos (bread and carrot, two per grid cell) at 48 px, the tiny encoders with an 8x8 anchor
-grid, 8 epochs, a closed-loop evaluation on held-out seeds. The recipe (docs/grasp.md says
-which parts are the paper's and which are ours): keypoint tokens read off the anchor maps and
-lifted to the table with the camera geometry, a keypoint loss that sharpens the maps, a grasp
-head that reads the target's grasp point and yaw off the features under the task map, random
-shifts of the images with the intrinsics moved along, a position code on the refined tokens, adaLN-Zero conditioning of the flow, end-effector actions
-normalised per chunk step and executed through IK, EMA weights, a full shuffle, a schedule in
-epochs. configs/cpu_grasp.py is the same recipe on twice the demos for twice the epochs.
+200 demos (bread and carrot, four per grid cell, with DART perturbations of the executed yaw)
+at 48 px, the tiny encoders with an 8x8 anchor grid, 8 epochs at batch 16, a closed-loop
+evaluation on 24 held-out seeds. The recipe (docs/grasp.md says which parts are the paper's and
+which are ours): keypoint tokens read off the anchor maps and lifted to the table with the
+camera geometry, a keypoint loss that sharpens the maps, a grasp head that reads the turn still
+to make off the images and feeds the flow (trained on the demo's grasp with noise, acting on
+the head's), random shifts of the images with the intrinsics moved along, a position code on
+the refined tokens, adaLN-Zero conditioning of the flow, end-effector actions normalised per
+chunk step and executed through IK, EMA weights, a full shuffle, a schedule in epochs.
+configs/cpu_grasp.py is the same recipe at batch 32 for twice the epochs.
 """
 
 from posa_jax.config import base_config, eval_defaults, generate_defaults, vit_config
@@ -23,8 +25,9 @@ def get_config():
     c.sim.image_size = size
     g = c.generate = generate_defaults(c.data)
     g.objects = ("bread", "carrot")
-    g.demos_per_cell = 2
+    g.demos_per_cell = 4             # 200 demos
     g.batch_size = 50
+    g.yaw_noise = 0.35               # DART: the executed yaw wanders, the labels stay clean
     c.data.dir = "runs/quickstart/data"
     c.data.block_episodes = 0        # a full shuffle (the whole split stays decoded)
 
@@ -43,14 +46,18 @@ def get_config():
     c.loss.keypoint_weight = 1.0     # the maps' soft-argmax pulled onto the projected points
     m.grasp_head = True              # the target's grasp point and yaw still to turn, read off
     #                                  the features under the task map, as a token for the flow
+    m.grasp_frame = "hand"           # ... the turn read off the images alone
+    m.grasp_teacher = True           # the flow trains on the demo's grasp with noise of about
+    m.grasp_noise_m = 0.02           # the head's held-out error; it acts on the head's
+    m.grasp_noise_rad = 0.09
     c.train.shift_pixels = 3         # random shifts of both cameras, the intrinsics moved along
 
-    c.train.batch_size = 32
+    c.train.batch_size = 16          # twice the updates of batch 32 in the same time on 2 cores
     c.train.num_epochs = 8.0         # sets num_steps and the cosine horizon
     c.train.ema_decay = 0.999
     c.train.log_every = 50
-    c.train.checkpoint_every = 500
-    c.train.val_every = 500
+    c.train.checkpoint_every = 1000
+    c.train.val_every = 1000
     c.train.val_batches = 2
     c.optim.lr = 1e-3
     c.optim.warmup_steps = 100
