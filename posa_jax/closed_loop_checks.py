@@ -265,10 +265,10 @@ def close_heights(grip, ee_z, plan, replan: int, tcp_height, demos, success=None
 
 
 def closed_loop(env, pol, params, tok, trials, demos=None, draws: int = 1) -> dict:
-    """Rollouts from ``trials`` = (scenes, env keys, object names) of ``sim.grasp_trials.make_trials`` or
-    ``demo_trials``, each scene ``draws`` times in one batch (another flow noise each). With
-    ``demos`` (the episodes of ``demo_trials``) also how far the end effector is from the
-    demo's at control steps 5, 10, 30 and 60 (m, mean), and
+    """Rollouts from ``trials`` = (scenes, env keys, object names) of
+    ``sim.grasp_trials.make_trials`` or ``demo_trials``, each scene ``draws`` times in one
+    batch (another flow noise each). With ``demos`` (the episodes of ``demo_trials``) also how
+    far the end effector is from the demo's at control steps 5, 10, 30 and 60 (m, mean), and
     ``first_frame_error``: the largest |pixel difference| (0-255) between the first head-camera
     image the policy saw and the demo's (0, or a level of float rounding at another batch size,
     when the scenes were rebuilt right; another seed: ~200), and ``post_grasp``

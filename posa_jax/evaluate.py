@@ -28,13 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from posa_jax import compile_cache, policies
+from posa_jax.jit import nn_jit
 from posa_jax.loading import prefix_of, resolve_policy
 from posa_jax.provenance import provenance
 from posa_jax.sim import objects, rollout as rollout_lib, scene as scene_lib
 from posa_jax.sim.env import GraspEnv
-from posa_jax.sim.grasp_trials import make_trials, video_trials
 from posa_jax.sim.expert import Expert, tcp_yaw, yaw_gap
-from posa_jax.jit import nn_jit
+from posa_jax.sim.grasp_trials import make_trials, video_trials
 from posa_jax.stats import wilson
 
 REVERSAL_DEADBAND = 0.002  # m per control step
@@ -49,6 +49,10 @@ def parse_conditions(text: str) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- rollout
+# what make_rollout records at every step without ``record_obs`` (the metrics read these)
+TRAJ_KEYS = ("ee", "dist", "yaw_err", "grip", "opening", "success", "done", "failed")
+
+
 def make_rollout(env: GraspEnv, policy, num_steps: int, record_obs: bool = False):
     """fn(params, env_keys [B], scenes [B], tokens [B, L], rng) -> traj dict of [T, B, ...]:
     ee [3], dist (to the grasp point), yaw_err (the hand's yaw from the expert's grasp yaw, rad,
@@ -132,10 +136,6 @@ def _take(tree, idx):
 def _take_episodes(traj, idx):
     """Episodes ``idx`` of a [T, B, ...] trajectory."""
     return jax.tree.map(lambda x: x[:, idx], traj)
-
-
-# what make_rollout records without ``record_obs`` (the metrics read these)
-TRAJ_KEYS = ("ee", "dist", "yaw_err", "grip", "opening", "success", "done", "failed")
 
 
 class Evaluator:
@@ -223,6 +223,7 @@ def _frames_fit(env: GraspEnv, evaluator: Evaluator, trials: int) -> bool:
 
 def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
              output: str, videos: int = 0) -> dict:
+    from posa_jax import viz
     env = GraspEnv(config.sim)
     ev = config.eval
     prefix = prefix_of(config)
@@ -257,7 +258,6 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
             m, secs = evaluator.run(pol, arch, params, tok, cond, trials,
                                     targets=tuple(ev.objects) or None, keep_frames=keep)
             if "frames" in m:
-                from posa_jax import viz
                 kept = [k for k in keep if k < len(m["objects"])]
                 viz.write_videos(m.pop("frames"), os.path.join(output, "videos"), label,
                                  list(m["objects"]), np.asarray(kept))
@@ -271,14 +271,12 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
                       for o, v in cells[cond]["per_object"].items()) + ")", flush=True)
         results["policies"][label] = cells
         if filmed and not inline:
-            from posa_jax import viz
             rec = evaluator.rollout_for(arch, pol, record_obs=True)
             scenes, env_keys, names, idx = video_trials(env, conditions[0], ev.objects, videos)
             tokens = jnp.asarray(tok([objects.instruction(names[i]) for i in idx]))
             traj = jax.device_get(rec(params, _take(env_keys, idx), _take(scenes, idx), tokens,
                                       jax.random.PRNGKey(7)))
             viz.write_videos(traj, os.path.join(output, "videos"), label, names, idx)
-    from posa_jax import viz
     with open(os.path.join(output, "results.json"), "w") as f:
         json.dump(results, f, indent=1)
     with open(os.path.join(output, "results.md"), "w") as f:
