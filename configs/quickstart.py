@@ -3,7 +3,7 @@
     python -m posa_jax.quickstart --config configs/quickstart.py --workdir runs/quickstart
 
 200 demos (bread and carrot, four per grid cell, with DART perturbations of the executed yaw)
-at 48 px, the tiny encoders with an 8x8 anchor grid, 8 epochs at batch 16, a closed-loop
+at 48 px, the tiny encoders with an 8x8 anchor grid, 6 epochs at batch 8, a closed-loop
 evaluation on 24 held-out seeds. The recipe (docs/grasp.md says which parts are the paper's and
 which are ours): keypoint tokens read off the anchor maps and lifted to the table with the
 camera geometry, a keypoint loss that sharpens the maps, a grasp head that reads the turn still
@@ -11,7 +11,7 @@ to make off the images and feeds the flow (trained on the demo's grasp with nois
 the head's), random shifts of the images with the intrinsics moved along, a position code on
 the refined tokens, adaLN-Zero conditioning of the flow, end-effector actions normalised per
 chunk step and executed through IK, EMA weights, a full shuffle, a schedule in epochs.
-configs/cpu_grasp.py is the same recipe at batch 32 for twice the epochs.
+configs/cpu_grasp.py is the same recipe at batch 32 for 16 epochs.
 """
 
 from posa_jax.config import base_config, eval_defaults, generate_defaults, vit_config
@@ -52,8 +52,8 @@ def get_config():
     m.grasp_noise_rad = 0.09
     c.train.shift_pixels = 3         # random shifts of both cameras, the intrinsics moved along
 
-    c.train.batch_size = 16          # twice the updates of batch 32 in the same time on 2 cores
-    c.train.num_epochs = 8.0         # sets num_steps and the cosine horizon
+    c.train.batch_size = 8           # on 2 cores the updates, more than the samples, set the score
+    c.train.num_epochs = 6.0         # sets num_steps and the cosine horizon
     c.train.ema_decay = 0.999
     c.train.log_every = 50
     c.train.checkpoint_every = 1000

@@ -85,7 +85,7 @@ def attention_panel(ckpt: str, condition: str = "basic", seed: int = 0) -> dict:
     config, folder = loading.load_checkpoint(ckpt)
     env = GraspEnv(loading.sim_of(config))
     pol, params, tok = loading.build_learned(config, folder, env, 10).parts()
-    targets = tuple(config.get("eval", {}).get("objects", ())) or None  # trained objects
+    targets = tuple(config.eval.objects) or None  # the trained objects
     scenes, keys, names, _ = grasp_trials.make_trials(env, condition, 1, targets or None)
     st = jax.vmap(env.reset)(keys[:1], jax.tree.map(lambda x: x[:1], scenes))
     obs = policies.observe_batch(env, st)

@@ -134,8 +134,8 @@ def ee_relative_chunks(state: np.ndarray, action: np.ndarray, chunk: int) -> np.
 
 
 def action_mode(model_cfg) -> str:
-    """``config.model.action_mode`` (checkpoints saved before it existed: "joint")."""
-    mode = str(model_cfg.get("action_mode", "joint"))
+    """``config.model.action_mode``, checked."""
+    mode = str(model_cfg.action_mode)
     if mode not in ACTION_MODES:
         raise ValueError(f"config.model.action_mode={mode!r}; valid: {', '.join(ACTION_MODES)}")
     return mode
@@ -237,8 +237,7 @@ class Codec:
     @classmethod
     def for_model(cls, model_cfg, stats, where: str = "the dataset") -> "Codec":
         return cls(action_mode(model_cfg), stats, int(model_cfg.chunk),
-                   bool(model_cfg.get("relative_actions", False)),
-                   bool(model_cfg.get("chunk_step_stats", False)), where)
+                   bool(model_cfg.relative_actions), bool(model_cfg.chunk_step_stats), where)
 
     @property
     def width(self) -> int:

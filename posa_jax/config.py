@@ -287,29 +287,28 @@ def validate_config(cfg: ml_collections.ConfigDict,
     m = cfg.model
     if m.refine not in REFINE_MODES:
         raise ValueError(f"config.model.refine={m.refine!r}; valid: {REFINE_MODES}")
-    if m.get("refine_gate", "soft") not in REFINE_GATES:
+    if m.refine_gate not in REFINE_GATES:
         raise ValueError(f"config.model.refine_gate={m.refine_gate!r}; valid: {REFINE_GATES}")
-    if not 0.0 < m.get("refine_threshold", 0.5) < 1.0:
+    if not 0.0 < m.refine_threshold < 1.0:
         raise ValueError(f"config.model.refine_threshold={m.refine_threshold!r}: the hard gate "
                          f"cuts a map in [0, 1], so give a value strictly between 0 and 1")
-    if m.get("refine_mask_input", False) and (m.get("refine_gate", "soft") == "soft"
-                                              or m.vision_backbone != "dino"):
+    if m.refine_mask_input and (m.refine_gate == "soft" or m.vision_backbone != "dino"):
         raise ValueError("config.model.refine_mask_input=True blanks DINOv2's input outside a "
                          "hard gate's cut: set config.model.refine_gate to 'hard' or "
                          "'hard_relative' and config.model.vision_backbone='dino'")
     from posa_jax.losses import FOCAL_REDUCTIONS  # jax-importing: only when validating
-    reduction = cfg.loss.get("focal_reduction", "mean")
+    reduction = cfg.loss.focal_reduction
     if reduction not in FOCAL_REDUCTIONS:
         raise ValueError(f"config.loss.focal_reduction={reduction!r}; valid: "
                          f"{', '.join(FOCAL_REDUCTIONS)}")
-    if m.get("chunk_step_stats", False) and not m.relative_actions:
+    if m.chunk_step_stats and not m.relative_actions:
         raise ValueError("config.model.chunk_step_stats=True normalises relative action "
                          "chunks per step; set config.model.relative_actions=True as well")
     from posa_jax.actions import ACTION_MODES
-    if m.get("action_mode", "joint") not in ACTION_MODES:
+    if m.action_mode not in ACTION_MODES:
         raise ValueError(f"config.model.action_mode={m.action_mode!r}; valid: "
                          f"{', '.join(ACTION_MODES)}")
-    if not 0.0 <= cfg.train.get("ema_decay", 0.0) < 1.0:
+    if not 0.0 <= cfg.train.ema_decay < 1.0:
         raise ValueError(f"config.train.ema_decay={cfg.train.ema_decay!r} must be in [0, 1) "
                          f"(0: no EMA)")
     if m.vision_backbone not in BACKBONES:
@@ -317,18 +316,18 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):
         raise ValueError(f"config.train.compute_dtype={cfg.train.compute_dtype!r}; "
                          "valid: 'float32', 'bfloat16'")
-    if "sim" in cfg and int(cfg.sim.get("image_size", m.image_size)) != int(m.image_size):
+    if "sim" in cfg and int(cfg.sim.image_size) != int(m.image_size):
         raise ValueError(f"config.sim.image_size={cfg.sim.image_size} differs from "
                          f"config.model.image_size={m.image_size}: the policy would be judged on "
                          "images of another size than it sees; set both to the same value")
-    if m.get("grasp_frame", "world") not in ("world", "hand", "scene"):
+    if m.grasp_frame not in ("world", "hand", "scene"):
         raise ValueError(f"config.model.grasp_frame={m.grasp_frame!r}; valid: 'world', "
                          "'hand', 'scene'")
-    cams = tuple(m.get("grasp_cameras", ()))
+    cams = tuple(m.grasp_cameras)
     if any(not 0 <= int(i) < int(m.num_cameras) for i in cams) or len(set(cams)) != len(cams):
         raise ValueError(f"config.model.grasp_cameras={cams}: distinct camera indices in "
                          f"[0, {m.num_cameras}) (0 is the head camera), or () for all")
-    if m.get("grasp_head", False) and cfg.loss.get("grasp_weight", 1.0) <= 0:
+    if m.grasp_head and cfg.loss.grasp_weight <= 0:
         raise ValueError("config.model.grasp_head=True needs config.loss.grasp_weight > 0 "
                          "(the head learns only from that loss)")
     for name in ("clip_vision", "dino"):

@@ -428,7 +428,7 @@ def main(argv=None):
                  "--demo-scenes")
     cfg, folder = loading.load_checkpoint(a.checkpoint)
     env = GraspEnv(loading.sim_of(cfg))
-    replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
+    replan = a.replan_every or int(cfg.eval.replan_every)
     steps, schedule = loading.prefix_of(cfg)
     prefix = (steps if a.prefix_steps is None else a.prefix_steps,
               a.prefix_schedule or schedule)
@@ -436,10 +436,10 @@ def main(argv=None):
     pol.flow_steps = a.flow_steps or None
     ds = rlds.load_dataset(a.data_dir, a.data_name or cfg.data.name, a.split)
     eps = [ds[i] for i in range(min(a.episodes, len(ds)))]
-    targets = tuple(cfg.get("eval", {}).get("objects", ())) or None
+    targets = tuple(cfg.eval.objects) or None
     fn = chunk_fn(pol, params)
     out = dict(provenance(), checkpoint=os.path.basename(os.path.normpath(a.checkpoint)),
-               relative_actions=bool(cfg.model.get("relative_actions", False)),
+               relative_actions=bool(cfg.model.relative_actions),
                train_steps=int(cfg.train.num_steps), split=a.split, replan_every=replan,
                prefix_steps=pol.prefix, prefix_schedule=pol.schedule, draws=a.draws,
                flow_steps=a.flow_steps or int(cfg.loss.flow_steps))

@@ -184,20 +184,23 @@ class Evaluator:
 
 
 def inference_ms(policy, params, env: GraspEnv, tokenizer, repeats: int = 10) -> float | None:
-    """Median ms of one policy call (batch 1, observation already rendered)."""
+    """Median ms of one policy call (batch 1, observation already rendered). The call has no
+    data-dependent control flow, so it is timed on zeros of the observation's shapes: those
+    come from ``jax.eval_shape`` of the reset, the render and the policy's init, which
+    compiles none of them (compiling them cost about 30 s on a CPU)."""
     if not isinstance(policy, policies.LearnedPolicy):
         return None
     scenes, env_keys, names, _ = make_trials(env, "basic", 1)
     tokens = jnp.asarray(tokenizer([objects.instruction(names[0])]))
 
-    @jax.jit  # one program: run eagerly, the reset and the render cost about a minute on a CPU
     def start(params, env_keys, scenes, tokens):
         st = jax.vmap(env.reset)(env_keys, scenes)
         return (policies.observe_batch(env, st),
                 policy.init(params, jax.random.PRNGKey(0), st, tokens)["grasp"])
 
-    obs, grasp = start(params, _take(env_keys, np.arange(1)), _take(scenes, np.arange(1)),
-                       tokens)
+    shapes = jax.eval_shape(start, params, _take(env_keys, np.arange(1)),
+                            _take(scenes, np.arange(1)), tokens)
+    obs, grasp = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     fn = nn_jit(lambda p, o, t, r, g: policy.chunk(p, o, t, r, grasp=g)[0])
     jax.block_until_ready(fn(params, obs, tokens, jax.random.PRNGKey(0), grasp))
     times = []

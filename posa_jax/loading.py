@@ -45,12 +45,14 @@ class Loaded:
 
 def load_checkpoint(path: str):
     """(config, export folder) of a workdir or its export/ folder; nothing is compiled. The
-    saved config comes merged over today's defaults (``config.with_defaults``)."""
+    saved config comes merged over today's defaults (``config.with_defaults``), with an
+    ``eval`` section of ``eval_defaults`` where it was saved without one."""
     folder = os.path.join(path, "export") if os.path.isdir(os.path.join(path, "export")) else path
     if not os.path.isfile(os.path.join(folder, "config.json")):
         raise FileNotFoundError(f"{path} is not a trained run: no config.json in {folder}")
     saved = ckpt_lib.read_json(os.path.join(folder, "config.json"))
-    config = with_defaults(saved, {"eval": eval_defaults(), "sim": sim_config()})
+    config = with_defaults(dict(saved, eval=saved.get("eval", {})),
+                           {"eval": eval_defaults(), "sim": sim_config()})
     return config, folder
 
 
@@ -80,7 +82,7 @@ def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
                   prefix: tuple[int, str] | None = None) -> Loaded:
     """The ``LearnedPolicy`` of an export folder, labelled with its run's folder name;
     ``prefix`` (steps, schedule) of its chunk inpainting, default ``eval_defaults``'s."""
-    prefix = prefix or prefix_of({})
+    prefix = prefix or prefix_of()
     tokenizer = make_tokenizer(config)
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
     like = jax.eval_shape(lambda r: policy_lib.init_params(model, r), jax.random.key(0))
@@ -93,12 +95,11 @@ def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
     return Loaded(label, pol, params, tokenizer, arch)
 
 
-def prefix_of(config) -> tuple[int, str]:
-    """(``config.eval.prefix_steps``, ``prefix_schedule``), the defaults of ``eval_defaults``
-    for configs saved before the keys existed (-1: the whole overlap, ``LearnedPolicy``)."""
-    ev, d = config.get("eval", {}), eval_defaults()
-    return (int(ev.get("prefix_steps", d.prefix_steps)),
-            str(ev.get("prefix_schedule", d.prefix_schedule)))
+def prefix_of(config=None) -> tuple[int, str]:
+    """(``config.eval.prefix_steps``, ``prefix_schedule``); no config: ``eval_defaults``'
+    (-1: the whole overlap, ``LearnedPolicy``)."""
+    ev = eval_defaults() if config is None else config.eval
+    return int(ev.prefix_steps), str(ev.prefix_schedule)
 
 
 def resolve_policy(spec: str, env: GraspEnv, replan_every: int,
@@ -106,7 +107,7 @@ def resolve_policy(spec: str, env: GraspEnv, replan_every: int,
     """The policy of a checkpoint path (a workdir or its export/), or of ``expert`` /
     ``random``; ``prefix``: ``LearnedPolicy``'s inpainted prefix (steps, schedule;
     ``build_learned``)."""
-    prefix = prefix or prefix_of({})
+    prefix = prefix or prefix_of()
     if spec in ("expert", "random"):
         pol = policies.ExpertPolicy(env) if spec == "expert" else policies.RandomPolicy(env)
         return Loaded(spec, pol, None, ByteTokenizer(), spec)

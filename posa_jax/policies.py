@@ -99,8 +99,8 @@ class LearnedPolicy:
         self.codec = actions_lib.Codec.for_model(model.config.model, stats,
                                                  "the checkpoint's statistics")
         self.ee = self.codec.mode == "ee"
-        self.oracle = bool(model.config.model.get("oracle", False))
-        self.grasp_head = bool(model.config.model.get("grasp_head", False))
+        self.oracle = bool(model.config.model.oracle)
+        self.grasp_head = bool(model.config.model.grasp_head)
         self.expert = Expert(env)  # its IK executes ee commands; its grasp pose feeds the oracle
         self.env, self.model, self.stats = env, model, stats
         self.k, self.flow_steps = int(replan_every), flow_steps

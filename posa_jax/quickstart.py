@@ -39,7 +39,7 @@ def run(config, workdir: str) -> dict:
 
     t0 = time.time()
     eval_dir = config.eval.output or os.path.join(workdir, "eval")
-    judged = [run_dir] + (["expert"] if config.eval.get("expert", True) else [])
+    judged = [run_dir] + (["expert"] if config.eval.expert else [])
     res = evaluate(config, judged, parse_conditions(config.eval.conditions),
                    int(config.eval.trials), eval_dir, int(config.eval.videos))
     out["eval"] = {p: {c: round(v["success_rate"], 3) for c, v in cells.items()}

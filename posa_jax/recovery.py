@@ -241,7 +241,7 @@ def main(argv=None):
         val = []
     env = GraspEnv(cfg.sim)
     loading.check_env_compatible(cfg, env, a.checkpoint)
-    replan = a.replan_every or int(cfg.get("eval", {}).get("replan_every", 10))
+    replan = a.replan_every or int(cfg.eval.replan_every)
     if a.control:  # the expert alone: no network to load
         pol, params, tok = None, None, make_tokenizer(cfg)
     else:

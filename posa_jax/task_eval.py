@@ -27,7 +27,7 @@ import numpy as np
 
 from posa_jax.loading import prefix_of, resolve_policy
 from posa_jax.provenance import provenance
-from posa_jax.sim import rollout as rollout_lib, scene as scene_lib, tasks
+from posa_jax.sim import rollout as rollout_lib, tasks
 from posa_jax.sim.task_env import TaskEnv
 from posa_jax.sim.task_trials import expert_rollout, make_trials
 from posa_jax.stats import wilson

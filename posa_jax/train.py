@@ -62,7 +62,7 @@ def initial_state(params, tx, seed: int, sharding: NamedSharding, ema: bool = Fa
 def resolve_epochs(config, windows: int, batch_size: int) -> None:
     """``config.train.num_epochs`` > 0: sets ``train.num_steps`` and ``optim.total_steps`` to
     ceil(num_epochs * windows / batch_size) in place (the saved config holds the result)."""
-    epochs = float(config.train.get("num_epochs", 0.0))
+    epochs = float(config.train.num_epochs)
     if epochs <= 0:
         return
     steps = int(math.ceil(epochs * windows / batch_size))
@@ -84,7 +84,7 @@ def build_model_and_params(config, tokenizer):
 
 def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int):
     ds = rlds.load_dataset(config.data.dir, config.data.name, split)
-    if config.data.get("skip_bad_episodes", False):
+    if config.data.skip_bad_episodes:
         from posa_jax.data.check import scan
         bad = scan(ds)
         for b in bad:
@@ -101,8 +101,8 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
                           decode_threads=int(config.data.decode_threads),
                           shard_index=jax.process_index(),
                           relative=bool(config.model.relative_actions),
-                          chunk_steps=bool(config.model.get("chunk_step_stats", False)),
-                          action_mode=str(config.model.get("action_mode", "joint")))
+                          chunk_steps=bool(config.model.chunk_step_stats),
+                          action_mode=str(config.model.action_mode))
     return ds, loader
 
 
@@ -200,7 +200,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
     state = initial_state(params, tx, config.seed, repl,
-                          ema=float(config.train.get("ema_decay", 0.0)) > 0)
+                          ema=float(config.train.ema_decay) > 0)
     step_fn = nn_jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
                      out_shardings=(repl, repl), donate_argnums=0)
 
@@ -209,7 +209,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
     state_bytes = sum(x.nbytes for x in jax.tree.leaves(state) if hasattr(x, "nbytes"))
     ckpt_lib.check_writable(workdir, (config.train.keep_checkpoints + 2) * state_bytes)
     ckpts = ckpt_lib.RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
-    restored = ckpts.restore_latest(state, strict=bool(config.train.get("strict_resume", False)),
+    restored = ckpts.restore_latest(state, strict=bool(config.train.strict_resume),
                                     log=lambda msg: print(msg, file=sys.stderr))
     start = 0
     if restored is not None:

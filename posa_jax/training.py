@@ -90,7 +90,7 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
     shardings); metrics are float32 scalars."""
     schedule = learning_rate(config.optim)
     warmup = int(config.optim.anchor_warmup_steps)
-    shift = int(config.train.get("shift_pixels", 0))
+    shift = int(config.train.shift_pixels)
 
     def step(state: TrainState, batch: dict):
         rng = jax.random.fold_in(state.rng, state.step)
@@ -107,7 +107,7 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
                        anchor_stage=1.0 - action_weight)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         ema = None if state.ema is None else ema_update(
-            state.ema, params, float(config.train.get("ema_decay", 0.0)), state.step)
+            state.ema, params, float(config.train.ema_decay), state.step)
         new = state.replace(step=state.step + 1, params=params, opt_state=opt_state, ema=ema)
         return new, metrics
 

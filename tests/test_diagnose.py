@@ -1,7 +1,5 @@
 """posa_jax/diagnose.py on the tiny checkpoint: offline chunk numbers on its demo
-frames, closed-loop numbers, one JSON with provenance. Also the paper-table experiments'
-train-then-evaluate loop (experiments/paper_tables.py) on the tiny checkpoint's config, here so
-that it reuses the checkpoint fixture's compiled training program."""
+frames, closed-loop numbers, one JSON with provenance."""
 
 import json
 import pathlib
@@ -256,67 +254,4 @@ def test_prefix_inpainting_keeps_the_committed_actions(tiny_checkpoint):
     assert np.abs(acts[0, 8:, :-1] - known[0, 8:, :-1]).max() > 1e-3
     plain, _ = fn(params, obs, tokens, key, known, 0 * w)
     np.testing.assert_allclose(plain, jax.jit(pol.chunk)(params, obs, tokens, key)[0],
-                               atol=1e-5)
-
-
-def test_seeded_variants_train_evaluate_and_resume(tiny_checkpoint, tmp_path, capsys):
-    """paper_tables' train-then-evaluate loop for real at the smallest size: one variant x two
-    training seeds on 4 synthetic episodes (2 steps each, the tiny checkpoint's config, so its
-    compiled training program is reused), each judged in one basic episode.
-    Each seed trains in its own workdir from its own initial params, the table pools them, and
-    the same call again redoes nothing (no time left, yet it returns the same cells)."""
-    import argparse
-    from experiments import paper_tables
-    from posa_jax import runs
-    from posa_jax.config import eval_defaults
-    from tests.synthetic import tiny_run_config
-    cfg = tiny_run_config(str(tmp_path / "data"))
-    cfg.eval = eval_defaults()
-    cfg.eval.trials, cfg.eval.objects, cfg.eval.videos, cfg.eval.max_batch = 1, ("bread",), 0, 0
-    cfg.sim.episode_length = 20
-    args = argparse.Namespace(seeds=[0, 1], runs=str(tmp_path / "runs"), conditions=["basic"],
-                              eval_reserve=0.0, eval_group=0)
-    res, md = paper_tables._success("T", {"full": {}}, cfg, args, runs.Budget(0))
-    groups = res["groups"]
-    assert groups == {"full": ["full", "full_s1"]}
-    markers = {r: runs.read_marker(str(tmp_path / "runs" / r)) for r in groups["full"]}
-    assert markers["full_s1"]["overrides"] == {"seed": 1} and markers["full"]["overrides"] == {}
-    assert all(m["finished"] for m in markers.values())
-    seed_rows = md.split("### T: each training seed")[1].splitlines()
-    assert any(r.startswith("| full, seed 1 | ") and r.endswith("(n=1) |") for r in seed_rows)
-    saved = [json.load(open(tmp_path / "runs" / r / "config.json")) for r in groups["full"]]
-    assert [c["seed"] for c in saved] == [0, 1]
-    first = [json.load(open(tmp_path / "runs" / r / "train_history.json"))[0]["loss"]
-             for r in groups["full"]]
-    assert first[0] != first[1]          # different initial params and batches
-    pooled_cell = res["policies"]["full"]["basic"]
-    assert pooled_cell["trials"] == 2 and len(pooled_cell["seeds"]) == 2
-    assert [res["runs"][r]["basic"]["trials"] for r in groups["full"]] == [1, 1]
-    capsys.readouterr()
-    again = paper_tables._run(cfg, {"full": {}}, args, runs.Budget(1e-9))
-    assert again[0]["policies"] == res["policies"]
-    assert "[train]" not in capsys.readouterr().out
-
-
-def test_the_evaluation_films_its_own_first_episode(tiny_checkpoint, tmp_path):
-    """With ``videos``, the first condition's rollout records the filmed episode on the way (no
-    rollout of its own): one GIF of an evaluated object, as long as its episode, and the same
-    cells as an evaluation that films nothing."""
-    import imageio.v2 as imageio
-    from posa_jax import evaluate as E
-    from posa_jax.config import eval_defaults
-    from tests.synthetic import tiny_run_config
-    cfg = tiny_run_config(str(tmp_path / "data"))
-    cfg.eval = eval_defaults()
-    cfg.eval.objects, cfg.eval.max_batch = ("bread",), 0
-    cfg.sim.episode_length = 20       # the paper-table test's rollout: batch 1, 20 steps
-    filmed = E.evaluate(cfg, [tiny_checkpoint], ["basic"], 1, str(tmp_path / "a"), videos=1)
-    plain = E.evaluate(cfg, [tiny_checkpoint], ["basic"], 1, str(tmp_path / "b"), videos=0)
-    gifs = sorted((tmp_path / "a" / "videos").glob("*.gif"))
-    assert [g.name for g in gifs] == ["run_0_bread.gif"]
-    assert not (tmp_path / "b" / "videos").exists()
-    assert 1 <= len(imageio.mimread(gifs[0])) <= 20
-    a, b = filmed["policies"]["run"]["basic"], plain["policies"]["run"]["basic"]
-    assert a["successes"] == b["successes"] and a["per_object"] == b["per_object"]
-    np.testing.assert_allclose(a["distance_curve"]["median"], b["distance_curve"]["median"],
                                atol=1e-5)

@@ -132,3 +132,27 @@ def test_task_stage_table_through_the_cli(tmp_path):
     assert set(cell["stages"]) == {"pick_up", "at_side"}
     assert res["meta"]["commit"] and res["meta"]["device"]
     assert "| random | 0.0 | 0.0 | 0.0 | 2 |" in (out / "results.md").read_text()
+
+
+def test_the_evaluation_films_its_own_first_episode(tiny_checkpoint, tmp_path):
+    """With ``videos``, the first condition's rollout records the filmed episode on the way (no
+    rollout of its own): one GIF of an evaluated object, as long as its episode, and the same
+    cells as an evaluation that films nothing."""
+    import imageio.v2 as imageio
+    from posa_jax import evaluate as E
+    from posa_jax.config import eval_defaults
+    from tests.synthetic import tiny_run_config
+    cfg = tiny_run_config(str(tmp_path / "data"))
+    cfg.eval = eval_defaults()
+    cfg.eval.objects, cfg.eval.max_batch = ("bread",), 0
+    cfg.sim.episode_length = 20       # the paper-table test's rollout: batch 1, 20 steps
+    filmed = E.evaluate(cfg, [tiny_checkpoint], ["basic"], 1, str(tmp_path / "a"), videos=1)
+    plain = E.evaluate(cfg, [tiny_checkpoint], ["basic"], 1, str(tmp_path / "b"), videos=0)
+    gifs = sorted((tmp_path / "a" / "videos").glob("*.gif"))
+    assert [g.name for g in gifs] == ["run_0_bread.gif"]
+    assert not (tmp_path / "b" / "videos").exists()
+    assert 1 <= len(imageio.mimread(gifs[0])) <= 20
+    a, b = filmed["policies"]["run"]["basic"], plain["policies"]["run"]["basic"]
+    assert a["successes"] == b["successes"] and a["per_object"] == b["per_object"]
+    np.testing.assert_allclose(a["distance_curve"]["median"], b["distance_curve"]["median"],
+                               atol=1e-5)

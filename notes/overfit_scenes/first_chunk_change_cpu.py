@@ -98,7 +98,7 @@ def one_run(run_dir: str, data_dir: str, change: dict, episodes: int) -> dict:
     encode = jax.jit(lambda im, t: pol.model.apply({"params": params}, im, t,
                                                    method=PosAPolicy.encode))
     chunk = jax.jit(lambda o, t, r: pol.chunk(params, o, t, r)[0])
-    soft = cfg.model.get("refine_gate", "soft") == "soft"
+    soft = cfg.model.refine_gate == "soft"
     patch = (cfg.model.dino if cfg.model.vision_backbone == "dino" else cfg.model.clip_vision
              ).patch_size                                   # the refined tokens' grid
     rows = []

@@ -75,18 +75,18 @@ def generate(config, progress: bool = True) -> tuple[list[dict], dict]:
     naming a task of ``posa_jax.sim.tasks`` generates that task's demos instead."""
     from tqdm import tqdm
     sc, gc = config.sim, config.generate
-    if gc.get("task", ""):
+    if gc.task:
         from posa_jax.data import generate_tasks
         return generate_tasks.generate_task(config, str(gc.task), progress)
     env = GraspEnv(sc)
     prior = scene_lib.make_prior(str(sc.condition), num_slots=int(sc.num_slots),
                                  disk_radius=float(sc.disk_radius))
-    names = list(gc.get("objects") or sc.get("objects") or ())
+    names = list(gc.objects or sc.objects or ())
     names = names or [objects.NAMES[i] for i in prior.targets]
     tasks = tasks_from_config(gc, names)
     B = int(gc.batch_size)
     run = make_batch_fn(env, prior, int(sc.episode_length),
-                        float(config.generate.get("yaw_noise", 0.0)))
+                        float(gc.yaw_noise))
     episodes, steps, t0, t_compile = [], 0, time.time(), None
     bar = tqdm(total=len(tasks), desc="demos", disable=not progress)
     for start in range(0, len(tasks), B):
@@ -141,19 +141,19 @@ def main(argv):
     compile_cache.enable()
     config = flags.FLAGS.config
     gc = config.generate
-    if gc.get("data_dir"):  # fail before minutes of generation, not after
+    if gc.data_dir:  # fail before minutes of generation, not after
         from posa_jax.data import rlds
         try:
             rlds.check_writable(str(gc.data_dir), str(gc.name),
-                                overwrite=bool(gc.get("overwrite", False)))
+                                overwrite=bool(gc.overwrite))
         except FileExistsError as err:
             raise SystemExit(f"{err} (--config.generate.name / .overwrite=True)") from None
     episodes, summary = generate(config)
     print("summary: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                                  for k, v in summary.items()))
-    if gc.get("data_dir") and episodes:
+    if gc.data_dir and episodes:
         path = save_episodes(episodes, str(gc.data_dir), str(gc.name),
-                             bool(gc.get("overwrite", False)))
+                             bool(gc.overwrite))
         print(f"wrote {len(episodes)} episodes to {path}")
 
 

@@ -33,7 +33,7 @@ def generate_task(config, task: str, progress: bool = True) -> tuple[list[dict],
     env = TaskEnv(sc, task)
     n = int(gc.num_episodes) if int(gc.num_episodes) > 0 else 200
     trials = task_trials.make_trials(env, n, split="train", seed_split="train",
-                                   first=int(gc.get("first_seed", 0)))
+                                   first=int(gc.first_seed))
     B = int(gc.batch_size)
     fn = jax.jit(task_trials.expert_rollout(env, int(env.cfg.episode_length), with_obs=True))
     episodes, steps, t0 = [], 0, time.time()
