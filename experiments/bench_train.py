@@ -11,7 +11,10 @@ through the real writer, opens it with the real loader, and measures, in this or
 (c) the loader alone: batches/s out of ``WindowLoader`` (its prefetch thread as configured),
     and with the host->device copy;
 (d) the training loop as ``posa_jax.train`` runs it (next batch, copy, step, read the previous
-    step's loss), steps/s, and the share of the loop spent waiting for data.
+    step's loss), steps/s, and the share of the loop spent waiting for data;
+(e) the same loop on the split resident on the device (``posa_jax.data.resident``,
+    ``config.data.loader="device"``): its set-up, the gather alone, the loop, and both loops
+    as a share of (b).
 The slowest of (b) and (c) bounds (d); the JSON says which. ``--quick`` shrinks the run for a CPU.
 ``--config.<key>=<value>`` overrides the config as in ``posa_jax.train`` (the JSON records them).
 """
@@ -33,7 +36,7 @@ from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 import posa_jax  # noqa: E402,F401
 from posa_jax import compile_cache  # noqa: E402
 from posa_jax.config import validate_config  # noqa: E402
-from posa_jax.data import rlds  # noqa: E402
+from posa_jax.data import resident, rlds  # noqa: E402
 from posa_jax.jit import nn_jit  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
@@ -160,27 +163,61 @@ def bench(args, overrides: list[str]):
           f"{result['loader_copy_batches_per_s']:.1f}")
 
     # (d) the training loop
-    waited, pending, n, t0 = 0.0, None, 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        w = time.perf_counter()
-        b = shard_batch(next(it), data_sh)
-        waited += time.perf_counter() - w
-        box["state"], m = step_fn(box["state"], b)
-        if pending is not None:
-            float(pending["loss"])
-        pending, n = m, n + 1
-    float(pending["loss"])
-    elapsed = time.perf_counter() - t0
-    result["loop_steps_per_s"] = n / elapsed
-    result["loop_data_wait_fraction"] = waited / elapsed
-    result["loop_samples_per_s"] = n * cfg.train.batch_size / elapsed
+    def loop(next_batch):
+        """(steps/s, data-wait share) of posa_jax.train's loop over ``next_batch``."""
+        waited, pending, n, t0 = 0.0, None, 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            w = time.perf_counter()
+            b = next_batch()
+            waited += time.perf_counter() - w
+            box["state"], m = step_fn(box["state"], b)
+            if pending is not None:
+                float(pending["loss"])
+            pending, n = m, n + 1
+        float(pending["loss"])
+        elapsed = time.perf_counter() - t0
+        return n / elapsed, waited / elapsed
+
+    bs = cfg.train.batch_size
+    result["loop_steps_per_s"], result["loop_data_wait_fraction"] = loop(
+        lambda: shard_batch(next(it), data_sh))
+    result["loop_samples_per_s"] = result["loop_steps_per_s"] * bs
     bound = min(result["device_step_per_s"], result["loader_copy_batches_per_s"])
     result["bound_by"] = ("device" if bound == result["device_step_per_s"] else "host data")
-    loader.close()
     save()
     log(f"loop: {result['loop_steps_per_s']:.1f} steps/s "
           f"({result['loop_samples_per_s']:.0f} samples/s), data wait "
           f"{100 * result['loop_data_wait_fraction']:.0f}%; bound by {result['bound_by']}")
+
+    # (e) the same loop on the split resident on the device (config.data.loader="device")
+    t0 = time.perf_counter()
+    packed = resident.pack(loader.dataset, tokenizer, loader.stats, loader.codec,
+                           int(cfg.model.chunk))
+    dev = resident.ResidentLoader(packed, bs, seed=cfg.seed,
+                                  block_episodes=cfg.data.block_episodes or None,
+                                  sharding=data_sh, data_sharding=repl)
+    dit = iter(dev)
+    jax.block_until_ready(next(dit))
+    result["resident_setup_s"] = time.perf_counter() - t0
+    result["resident_bytes"] = packed.nbytes
+    del packed
+    result["resident_batches_per_s"], _ = rate(lambda: jax.block_until_ready(next(dit)),
+                                               seconds)
+    result["resident_loop_steps_per_s"], result["resident_loop_data_wait_fraction"] = loop(
+        lambda: next(dit))
+    result["resident_loop_samples_per_s"] = result["resident_loop_steps_per_s"] * bs
+    result["resident_loop_vs_device_step"] = (result["resident_loop_steps_per_s"]
+                                              / result["device_step_per_s"])
+    result["host_loop_vs_device_step"] = (result["loop_steps_per_s"]
+                                          / result["device_step_per_s"])
+    loader.close()
+    save()
+    log(f"resident split ({result['resident_bytes'] / 1e9:.2f} GB, set up in "
+        f"{result['resident_setup_s']:.1f} s): gather {result['resident_batches_per_s']:.0f} "
+        f"batches/s; loop {result['resident_loop_steps_per_s']:.1f} steps/s "
+        f"({result['resident_loop_samples_per_s']:.0f} samples/s), "
+        f"{100 * result['resident_loop_vs_device_step']:.0f}% of the device step alone "
+        f"(host loader: {100 * result['host_loop_vs_device_step']:.0f}%)")
     log(f"wrote {args.out}")
 
 

@@ -169,6 +169,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.prefetch = 2            # batches built ahead by a host thread
     c.data.decode_threads = 0      # threads decoding episodes ahead (0: in the batch thread)
     c.data.skip_bad_episodes = False  # True: scan the splits at start, leave unreadable ones out
+    # where the training windows are cut (posa_jax.data.resident): "host" (numpy, host threads),
+    # "device" (the split resident on the device, windows gathered by compiled code), "auto"
+    # (device when the split fits device_budget_gb, host otherwise and on the CPU backend)
+    c.data.loader = "auto"
+    c.data.device_budget_gb = 0.0  # 0: half the accelerator's memory
 
     c.train = ml_collections.ConfigDict()
     t = c.train
@@ -304,6 +309,9 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if m.chunk_step_stats and not m.relative_actions:
         raise ValueError("config.model.chunk_step_stats=True normalises relative action "
                          "chunks per step; set config.model.relative_actions=True as well")
+    from posa_jax.data.resident import LOADERS
+    if cfg.data.loader not in LOADERS:
+        raise ValueError(f"config.data.loader={cfg.data.loader!r}; valid: {', '.join(LOADERS)}")
     from posa_jax.actions import ACTION_MODES
     if m.action_mode not in ACTION_MODES:
         raise ValueError(f"config.model.action_mode={m.action_mode!r}; valid: "

@@ -40,6 +40,22 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+_IMPORTED = time.time()
+
+
+def process_seconds() -> float:
+    """Seconds since this process started (Linux's /proc; elsewhere since this module was
+    imported)."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = float(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return time.time() - _IMPORTED
+
+
 def data_mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), ("data",))
 
@@ -103,6 +119,40 @@ def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int)
                           relative=bool(config.model.relative_actions),
                           chunk_steps=bool(config.model.chunk_step_stats),
                           action_mode=str(config.model.action_mode))
+    return ds, loader
+
+
+def open_train_data(config, tokenizer, per_host_batch: int, sharding, data_sharding):
+    """The training split and its loader: ``open_data``'s host loader, or the split resident on
+    the device (``posa_jax.data.resident``), as ``config.data.loader`` and the device budget
+    choose; the choice and why are printed."""
+    from posa_jax.data import resident
+
+    ds, host = open_data(config, tokenizer, "train", True, per_host_batch)
+    m = config.model
+    need = resident.estimate_bytes(host.episode_lengths, int(m.image_size),
+                                   int(m.num_cameras), int(m.state_dim), host.codec.width,
+                                   int(m.chunk))
+    kind, why = resident.choose_loader(
+        str(config.data.loader), need,
+        resident.device_budget(float(config.data.device_budget_gb)), jax.process_count())
+    print(f"[train] data: the {kind} loader ({why})", file=sys.stderr)
+    if kind == "host":
+        return ds, host
+    host.close()
+    t0 = time.time()
+    every = max(1, len(ds) // 10)
+
+    def progress(i, n):
+        if i % every == 0 or i == n:
+            print(f"[train] data: {i}/{n} episodes packed", file=sys.stderr)
+
+    packed = resident.pack(ds, tokenizer, ds.stats, host.codec, int(m.chunk), progress)
+    loader = resident.ResidentLoader(packed, per_host_batch, seed=config.seed, shuffle=True,
+                                     block_episodes=config.data.block_episodes or None,
+                                     sharding=sharding, data_sharding=data_sharding)
+    print(f"[train] data: {loader.num_windows} windows of {len(ds)} episodes on the device "
+          f"({packed.nbytes / 1e9:.2f} GB) in {time.time() - t0:.1f} s", file=sys.stderr)
     return ds, loader
 
 
@@ -185,7 +235,9 @@ def _train(config, workdir: str, progress: bool) -> dict:
                          f"of the data mesh; use a multiple of {n_dev}")
     per_host = gbs // jax.process_count()
     tokenizer = make_tokenizer(config)
-    train_ds, loader = open_data(config, tokenizer, "train", True, per_host)
+    repl = NamedSharding(mesh, PartitionSpec())
+    data_sh = NamedSharding(mesh, PartitionSpec("data"))
+    train_ds, loader = open_train_data(config, tokenizer, per_host, data_sh, repl)
     stats = train_ds.stats
     resolve_epochs(config, loader.num_windows, gbs)
     val_loader = None
@@ -197,8 +249,6 @@ def _train(config, workdir: str, progress: bool) -> dict:
 
     model, params = build_model_and_params(config, tokenizer)
     tx = make_optimizer(config.optim, params)
-    repl = NamedSharding(mesh, PartitionSpec())
-    data_sh = NamedSharding(mesh, PartitionSpec("data"))
     state = initial_state(params, tx, config.seed, repl,
                           ema=float(config.train.ema_decay) > 0)
     step_fn = nn_jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
@@ -234,6 +284,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
     history = ckpt_lib.read_json(history_path) if start and os.path.exists(history_path) else []
     history = [h for h in history if h["step"] <= start]
     pending = None  # metrics of the previous step, read one step late to keep the device busy
+    first_step_s = None  # time to the first step, from the process's start
     try:
         for step in range(start, total):
             tw = time.time()
@@ -250,6 +301,11 @@ def _train(config, workdir: str, progress: bool) -> dict:
             batch = shard_batch(batch, data_sh)
             position = loader.state_dict()
             state, metrics = step_fn(state, batch)
+            if first_step_s is None:
+                jax.block_until_ready(metrics)
+                first_step_s = process_seconds()
+                print(f"[train] first step done {first_step_s:.1f} s after the process "
+                      "started", file=sys.stderr)
             if pending is not None:
                 _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
                                waits)
@@ -298,6 +354,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
     summary = dict(workdir=os.path.abspath(workdir), steps=stopped_at or total,
                    finished=stopped_at is None, resumed_from=start,
                    export=export, devices=n_dev, seconds=time.time() - t0,
+                   first_step_seconds=first_step_s, loader=type(loader).__name__,
                    last=history[-1] if history else None)
     ckpt_lib.write_json(history_path, history)
     return summary

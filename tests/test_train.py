@@ -1,5 +1,6 @@
 """`python -m posa_jax.train` on a small synthetic RLDS dataset: resume after SIGKILL is
-bit-identical, half-written checkpoints are skipped, NaN stops cleanly, bad input is named."""
+bit-identical (and the device-resident split trains as the host loader does), half-written
+checkpoints are skipped, NaN stops cleanly, bad input is named."""
 
 import json
 import os
@@ -46,11 +47,15 @@ def final_params(workdir):
 
 
 def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
+    """The reference run reads its windows with the host loader (the CPU default), the killed
+    run and its resume from the split resident on the device: the same final weights."""
     ref = run(cli(tmp_path / "ref", data_dir))
     assert ref.returncode == 0, ref.stderr[-3000:]
+    assert "the host loader (no accelerator memory" in ref.stderr
+    resident = "--config.data.loader=device"
 
     work = tmp_path / "killed"
-    proc = subprocess.Popen(cli(work, data_dir), cwd=ROOT, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(cli(work, data_dir, resident), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     ckpt10 = work / "checkpoints" / "10"
     deadline = time.time() + 600
@@ -61,9 +66,10 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert not (work / "export").exists()
 
-    again = run(cli(work, data_dir))
+    again = run(cli(work, data_dir, resident))
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "resumed" in again.stderr
+    assert "resumed" in again.stderr and "the device loader" in again.stderr
+    assert "first step done" in again.stderr
     a, b = final_params(tmp_path / "ref"), final_params(work)
     leaves_a, leaves_b = [np.asarray(x) for x in jax_leaves(a)], [np.asarray(x) for x in
                                                                   jax_leaves(b)]
@@ -111,6 +117,16 @@ def test_bad_inputs(tmp_path, data_dir):
     cfg.model.clip_vision.image_size = cfg.model.dino.image_size = 64
     with pytest.raises(ValueError, match="image size: dataset 32x32, config 64x64"):
         train(cfg, str(tmp_path / "w1"), progress=False)
+    cfg = load_config("tiny")
+    cfg.data.dir = data_dir
+    cfg.data.loader = "gpu"
+    with pytest.raises(ValueError, match="config.data.loader='gpu'; valid: auto, host, device"):
+        train(cfg, str(tmp_path / "w1"), progress=False)
+    cfg.data.loader, cfg.data.device_budget_gb = "device", 1e-6  # the split needs ~0.01 GB
+    with pytest.raises(ValueError, match="over the device budget of 0.00 GB; set "
+                                         "config.data.loader='host'"):
+        train(cfg, str(tmp_path / "w1"), progress=False)
+    assert sorted(p.name for p in (tmp_path / "w1").iterdir()) == [".lock"]  # nothing written
     # a workdir trained with another architecture is refused before anything is written
     cfg = load_config("tiny")
     cfg.data.dir = data_dir
