@@ -7,7 +7,8 @@
 #   VARIANTS="no_position_code no_shift" bash experiments/grasp_ablation_cpu.sh
 #
 # Variables: WORK (default runs/ablation; its data/ is generated once and shared), VARIANTS
-# (names below; default all), PAR (runs at a time, default 2), ARGS (--config.* for every run).
+# (names below; default all), PAR (runs at a time, default 2), ARGS (--config.* for every run),
+# TABLE_ONLY=1 (no runs: the table of those in WORK).
 # Each run is `python -m posa_jax.quickstart` in WORK/<variant> (resumed if it exists); the
 # table of all summaries found goes to WORK/ablation.md and WORK/ablation.json.
 set -uo pipefail
@@ -32,14 +33,17 @@ for v in $VARIANTS; do
   [ -n "${OFF[$v]+x}" ] || { echo "unknown variant $v; valid: $ORDER" >&2; exit 2; }
 done
 mkdir -p "$W"
+[ "${TABLE_ONLY:-0}" = 1 ] && VARIANTS=""   # only the table of the runs already there
 run() {  # variant
   python -m posa_jax.quickstart --config configs/quickstart.py --workdir "$W/$1" \
     --config.data.dir="$W/data" --config.eval.expert=False $A ${OFF[$1]} > "$W/$1.log" 2>&1
   echo "[ablation] $1 rc=$? $(date -u +%T)"
 }
 first=${VARIANTS%% *}
-echo "[ablation] $first (generates the shared demos) $(date -u +%T)"
-run "$first"
+if [ -n "$first" ]; then
+  echo "[ablation] $first (generates the shared demos) $(date -u +%T)"
+  run "$first"
+fi
 rest=${VARIANTS#"$first"}
 for v in $rest; do
   while [ "$(jobs -rp | wc -l)" -ge "${PAR:-2}" ]; do sleep 5; done
