@@ -127,13 +127,14 @@ def gather(arrays: Mapping[str, Any], flat, chunk: int = windows.CHUNK) -> dict:
         "cam_pose": a["cam_pose"][flat]}
 
 
-class ResidentLoader:
-    """Batches of a ``Packed`` split gathered on the device (module docstring); the interface
-    ``posa_jax.train`` uses of ``windows.WindowLoader``: ``num_windows``, ``len`` (batches
-    per epoch, remainder dropped), ``state_dict`` / ``load_state_dict``, ``iter`` (one
-    iterator at a time, from the loader's position), ``close``. ``sharding``: where each batch
-    goes (e.g. split over a ``data`` mesh axis); ``data_sharding``: where the packed arrays go
-    (default: the first device; replicated over a mesh)."""
+class ResidentLoader(windows.Position):
+    """Batches of a ``Packed`` split gathered on the device (module docstring), with the
+    interface ``posa_jax.train`` uses of ``windows.WindowLoader``: ``num_windows``, ``len``
+    (batches per epoch, remainder dropped), ``state_dict`` / ``load_state_dict``
+    (``windows.Position``: the host loader's format), ``iter`` (one iterator at a time, from
+    the loader's position), ``close``. ``sharding``: where each batch goes (e.g. split over a
+    ``data`` mesh axis); ``data_sharding``: where the packed arrays go (default: the first
+    device; replicated over a mesh)."""
 
     def __init__(self, packed: Packed, batch_size: int, seed: int = 0, shuffle: bool = True,
                  block_episodes: int | None = 16, num_epochs: int | None = None,
@@ -167,23 +168,6 @@ class ResidentLoader:
 
     def __len__(self) -> int:
         return self.num_windows // self.batch_size
-
-    def state_dict(self) -> dict[str, int]:
-        """The position after the last batch taken, as ``WindowLoader.state_dict``."""
-        return {"epoch": self._epoch, "index": self._index, "seed": self.seed,
-                "batch_size": self.batch_size, "num_shards": self.num_shards,
-                "num_windows": self.num_windows}
-
-    def load_state_dict(self, state: Mapping[str, int]) -> None:
-        """Resumes at ``state`` (from either loader's ``state_dict``); call before ``iter``."""
-        for key in ("seed", "batch_size", "num_shards", "num_windows"):
-            if key in state and int(state[key]) != getattr(self, key):
-                raise ValueError(f"loader state has {key}={state[key]} but this loader has "
-                                 f"{getattr(self, key)}; resume with the same dataset and config")
-        epoch, index = int(state["epoch"]), int(state["index"])
-        if epoch < 0 or not 0 <= index <= self.num_windows:
-            raise ValueError(f"loader state epoch={epoch} index={index} is out of range")
-        self._epoch, self._index = epoch, index
 
     def epoch_order(self, epoch: int):
         """The flat step indices int32 [N] of one epoch's windows in reading order, on the

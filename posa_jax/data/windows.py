@@ -166,7 +166,31 @@ def collate(samples: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray
     return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
 
-class WindowLoader:
+class Position:
+    """A loader's position in its epochs and its checkpoint format, shared by every loader
+    (this module's and ``data.resident``'s), so a checkpoint resumes under either. Needs the
+    attributes ``_epoch``, ``_index``, ``seed``, ``batch_size``, ``num_shards`` and
+    ``num_windows``."""
+
+    def state_dict(self) -> dict[str, int]:
+        """The position after the last batch taken: {'epoch', 'index', ...checks}."""
+        return {"epoch": self._epoch, "index": self._index, "seed": self.seed,
+                "batch_size": self.batch_size, "num_shards": self.num_shards,
+                "num_windows": self.num_windows}
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        """Resumes at ``state`` (from ``state_dict``); call before ``iter``."""
+        for key in ("seed", "batch_size", "num_shards", "num_windows"):
+            if key in state and int(state[key]) != getattr(self, key):
+                raise ValueError(f"loader state has {key}={state[key]} but this loader has "
+                                 f"{getattr(self, key)}; resume with the same dataset and config")
+        epoch, index = int(state["epoch"]), int(state["index"])
+        if epoch < 0 or not 0 <= index <= self.num_windows:
+            raise ValueError(f"loader state epoch={epoch} index={index} is out of range")
+        self._epoch, self._index = epoch, index
+
+
+class WindowLoader(Position):
     """Iterable of numpy batches of windows; deterministic given ``seed``; resumable.
 
     ``dataset``: anything with ``len`` and ``dataset[i]`` -> episode dict (an
@@ -231,23 +255,6 @@ class WindowLoader:
         """Batches per epoch."""
         full, rest = divmod(self.num_windows, self.batch_size * self.num_shards)
         return full + (0 if self.drop_remainder or not rest else 1)
-
-    def state_dict(self) -> dict[str, int]:
-        """The position after the last batch taken: {'epoch', 'index', ...checks}."""
-        return {"epoch": self._epoch, "index": self._index, "seed": self.seed,
-                "batch_size": self.batch_size, "num_shards": self.num_shards,
-                "num_windows": self.num_windows}
-
-    def load_state_dict(self, state: Mapping[str, int]) -> None:
-        """Resumes at ``state`` (from ``state_dict``); call before ``iter``."""
-        for key in ("seed", "batch_size", "num_shards", "num_windows"):
-            if key in state and int(state[key]) != getattr(self, key):
-                raise ValueError(f"loader state has {key}={state[key]} but this loader has "
-                                 f"{getattr(self, key)}; resume with the same dataset and config")
-        epoch, index = int(state["epoch"]), int(state["index"])
-        if epoch < 0 or not 0 <= index <= self.num_windows:
-            raise ValueError(f"loader state epoch={epoch} index={index} is out of range")
-        self._epoch, self._index = epoch, index
 
     def _episode(self, i: int) -> dict:
         prep = self._cache.get(i)
@@ -429,5 +436,5 @@ def prefetch_to_device(iterator: Iterator, size: int = 2, sharding=None) -> Devi
 
 
 __all__ = ["CHUNK", "next_event_index", "chunk_indices", "prepare_episode", "window_at",
-           "epoch_order", "collate", "WindowLoader", "LoaderIterator", "DeviceIterator",
+           "epoch_order", "collate", "Position", "WindowLoader", "LoaderIterator", "DeviceIterator",
            "prefetch_to_device"]
