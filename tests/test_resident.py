@@ -112,7 +112,8 @@ def test_estimate_matches_the_packed_split(written):
     ds = rlds.load_dataset(written[0])
     codec = actions_lib.Codec("ee", ds.stats, 30)
     packed = resident.pack(ds, TOKENIZER, ds.stats, codec)
-    per_episode = packed.arrays["tokens"].nbytes + packed.arrays["grasp_pose"].nbytes
+    per_episode = sum(packed.arrays[k].nbytes
+                      for k in ("tokens", "grasp_pose", "start", "length"))
     size = packed.arrays["images"].shape[2]
     assert packed.nbytes - per_episode == resident.estimate_bytes(
         ds.episode_lengths, size, 2, 17, 5, 30)

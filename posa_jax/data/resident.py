@@ -9,8 +9,9 @@ flat step-major arrays (``Packed``; N steps, E episodes, C cameras)::
     ee_pos     float32 [N, 3]             hand_yaw  float32 [N]
     cam_K      float32 [N, C, 3, 3]       cam_pose  float32 [N, C, 4, 4]
     event      int32   [N]                flat index of the step's next gripper event, or -1
-    episode    int32   [N]                start, length  int32 [N]: its episode's first flat
-                                          index and length
+    episode    int32   [N]                the step's episode
+    start      int32   [E]                length  int32 [E]: each episode's first flat index
+                                          and its length
     grasp_pose float32 [E, 5]             tokens    int32 [E, L]
 
 ``ResidentLoader`` puts them on the device once and serves exactly the batches of
@@ -46,7 +47,6 @@ class Packed:
     arrays: dict[str, np.ndarray]
     lengths: np.ndarray
     offsets: np.ndarray
-    codec: actions_lib.Codec
 
     @property
     def nbytes(self) -> int:
@@ -59,7 +59,7 @@ def estimate_bytes(lengths: Sequence[int], image_size: int, num_cameras: int,
     per-step arrays (the module docstring), the per-episode ones ignored (they are small)."""
     steps = int(np.sum(lengths))
     floats = state_dim + chunk * width + 3 + 1 + num_cameras * (9 + 16)
-    return steps * (num_cameras * image_size * image_size * 3 + 4 * floats + 4 * 4)
+    return steps * (num_cameras * image_size * image_size * 3 + 4 * floats + 4 * 2)
 
 
 def episode_chunks(prep: Mapping[str, Any], chunk: int = windows.CHUNK) -> np.ndarray:
@@ -77,7 +77,7 @@ def pack(dataset, tokenizer: Callable[[Sequence[str]], np.ndarray],
     """Every episode of ``dataset`` (``len`` and ``dataset[i]``, as for ``WindowLoader``)
     prepared once and concatenated step-major; ``progress(done, total)`` after each one."""
     parts: dict[str, list[np.ndarray]] = {k: [] for k in _STEP_KEYS + (
-        "event", "episode", "start", "length", "grasp_pose", "tokens")}
+        "event", "episode", "grasp_pose", "tokens")}
     lengths, offset = [], 0
     for i in range(len(dataset)):
         prep = windows.prepare_episode(dataset[i], stats, tokenizer, codec)
@@ -89,8 +89,6 @@ def pack(dataset, tokenizer: Callable[[Sequence[str]], np.ndarray],
         ev = np.asarray(prep["event"], np.int64)
         parts["event"].append(np.where(ev >= 0, ev + offset, -1).astype(np.int32))
         parts["episode"].append(np.full((n,), i, np.int32))
-        parts["start"].append(np.full((n,), offset, np.int32))
-        parts["length"].append(np.full((n,), n, np.int32))
         parts["grasp_pose"].append(np.asarray(prep["grasp_pose"], np.float32)[None])
         parts["tokens"].append(np.asarray(prep["tokens"], np.int32)[None])
         lengths.append(n)
@@ -101,7 +99,9 @@ def pack(dataset, tokenizer: Callable[[Sequence[str]], np.ndarray],
         raise ValueError("the split holds no episodes: nothing to put on the device")
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
     lengths = np.asarray(lengths, np.int64)
-    return Packed(arrays, lengths, np.concatenate([[0], np.cumsum(lengths)[:-1]]), codec)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    arrays.update(start=offsets.astype(np.int32), length=lengths.astype(np.int32))
+    return Packed(arrays, lengths, offsets)
 
 
 def gather(arrays: Mapping[str, Any], flat, chunk: int = windows.CHUNK) -> dict:
@@ -111,12 +111,11 @@ def gather(arrays: Mapping[str, Any], flat, chunk: int = windows.CHUNK) -> dict:
     import jax.numpy as jnp
 
     a = arrays
-    start, length = a["start"][flat], a["length"][flat]
-    t = flat - start
-    steps = t[:, None] + jnp.arange(chunk)[None]                           # [B, K]
+    ep = a["episode"][flat]
+    start, length = a["start"][ep], a["length"][ep]
+    steps = (flat - start)[:, None] + jnp.arange(chunk)[None]             # [B, K]
     ev = a["event"][flat]
     valid = ev >= 0
-    ep = a["episode"][flat]
     return {
         "images": a["images"][flat], "state": a["state"][flat], "actions": a["actions"][flat],
         "action_mask": steps < length[:, None], "tokens": a["tokens"][ep],
@@ -147,7 +146,6 @@ class ResidentLoader(windows.Position):
         self.chunk = int(packed.arrays["actions"].shape[1])
         self.shuffle, self.block_episodes, self.num_epochs = bool(shuffle), block_episodes, \
             num_epochs
-        self.codec = packed.codec
         self.episode_lengths = [int(n) for n in packed.lengths]
         self.num_windows = int(packed.lengths.sum())
         self.num_shards = 1
@@ -155,9 +153,7 @@ class ResidentLoader(windows.Position):
             raise ValueError(f"{self.num_windows} windows make no batch of {batch_size}; "
                              "lower batch_size or write more episodes")
         self._offsets = np.asarray(packed.offsets, np.int64)
-        self._sharding = sharding
         self.arrays = jax.device_put(packed.arrays, data_sharding)
-        self.nbytes = packed.nbytes
         b, k = self.batch_size, self.chunk
         self._gather = jax.jit(
             lambda arrays, order, at: gather(
