@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Does the GPU policy (configs/gpu_grasp.py: 64/100 basic at 16 epochs, batch 128, 6,813
+# updates) need more updates? Trainings side by side on one card, on one set of demos: 2x and 4x
+# the epochs (e32, e64) and 3x the learning rate (lr3), then each one's 100 basic episodes.
+# Makes experiments/results/gpu/updates_<card>_<commit>/ (docs/grasp.md, "On one H100").
+#
+#   source scripts/device_env.sh && OUT=/tmp/out CALL=520 bash experiments/gpu_updates.sh
+#
+# The same command again on the same warm machine goes on where the last one stopped: the
+# demos stay, each training resumes from its checkpoint, and a finished one is evaluated.
+# Variables: OUT (results), CALL (seconds for this call, default 520), RUNS (gpu_seeds.sh's
+# variant:seed words, default "e32:0 e64:0 lr3:0"), EVAL_RESERVE (seconds kept for the
+# evaluations, default 0: the first call only trains), CONDITIONS (default basic).
+set -uo pipefail
+: "${OUT:?set OUT}"
+T0=$(date +%s)
+CALL=${CALL:-520}
+# the demos (kept on a warm machine: a second call finds them and goes straight on)
+BUDGET=200 STAGES="" bash experiments/gpu_grasp.sh || exit 1
+used=$(( $(date +%s) - T0 ))
+RUNS=${RUNS:-e32:0 e64:0 lr3:0} BUDGET=$(( CALL - used )) EVAL_RESERVE=${EVAL_RESERVE:-0} \
+  CONDITIONS=${CONDITIONS:-basic} bash experiments/gpu_seeds.sh
