@@ -25,7 +25,7 @@ def get_config():
     c.data.name = "posa_gpu_grasp"
     c.data.decode_threads = 4
     c.train.batch_size = 128
-    c.train.num_epochs = 16.0
+    c.train.num_epochs = 64.0                  # 4x cpu_grasp.py: 91/100 basic against 74 at 16 (H200)
     c.train.log_every = 100
     c.train.checkpoint_every = 2000
     c.train.val_every = 2000

@@ -23,7 +23,7 @@ source experiments/gpu_stages.sh   # stamp, left, pack
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>&1
 git rev-parse HEAD > "$R/commit.txt" 2>/dev/null || true
 git status --short > "$R/dirty.txt" 2>/dev/null || true
-STAGES=${STAGES:-train basic rest}
+STAGES=${STAGES-train basic rest}   # empty: the demos only
 if compgen -G "$W/data/*/*/episodes.json" > /dev/null; then
   stamp "data already here (an earlier call on this machine)"
 else
