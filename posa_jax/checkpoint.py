@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import fcntl
 import json
+import logging
 import os
 import shutil
 import socket
+import sys
 import time
 from typing import Any
 
@@ -241,13 +243,13 @@ class RunCheckpoints:
         interrupted saves are reported and removed."""
         self.clean_tmp(log)
         self.unreadable_steps = set()
+        _drop_closed_loop_callbacks()  # an aborted read's aftermath, which outlives this call
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
                 return (step, *self.restore(step, like_state))
             except Exception as err:  # orbax/tensorstore raise many kinds
                 where = os.path.join(self.workdir, "checkpoints", str(step))
-                why = str(err).strip().splitlines()[0][:200] if str(err).strip() else \
-                    type(err).__name__
+                why = _first_line(err)
                 move = f"mv {where} {where}.unreadable"
                 if strict:
                     raise CheckpointUnreadable(
@@ -285,6 +287,48 @@ class RunCheckpoints:
     def close(self) -> None:
         self.manager.close()
         self.best.close()
+
+
+def _first_line(err: Exception) -> str:
+    """The first line of an error, without TensorStore's trailing 'See full details: <bound
+    method ...>', at most 200 characters."""
+    text = str(err).strip()
+    if not text:
+        return type(err).__name__
+    return text.splitlines()[0].split(" See full TensorStore details")[0][:200]
+
+
+def _drop_closed_loop_callbacks() -> None:
+    """Silence the aftermath of an aborted restore, and only that: orbax's event loop closes
+    on the first failed read while TensorStore still finishes the others, and each of those
+    callbacks reaches ``sys.unraisablehook`` as RuntimeError('Event loop is closed'); the
+    read coroutines that failed too reach it when they are collected. Each would print a
+    traceback on stderr after the one line that names the step. Other unraisable errors
+    still go to the previous hook."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_posa_closed_loop_filter", False):
+        return
+
+    def hook(unraisable):
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        code = getattr(unraisable.object, "cr_code", None)  # a collected coroutine
+        if getattr(code, "co_name", "") == "_read_array_index_and_device_put":
+            return
+        previous(unraisable)
+
+    hook._posa_closed_loop_filter = True
+    sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_drop_unretrieved_read_errors)
+
+
+def _drop_unretrieved_read_errors(record) -> bool:
+    """asyncio's 'exception was never retrieved' for the reads of an unreadable checkpoint
+    (already reported in one line); every other asyncio record passes."""
+    text = record.getMessage()
+    return not ("exception was never retrieved" in text
+                and ("error while reading array index" in text or "in OCDBT database" in text))
 
 
 def export_params(workdir: str, params) -> str:

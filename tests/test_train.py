@@ -251,13 +251,31 @@ def test_an_unreadable_latest_checkpoint_falls_back_to_the_one_before(tmp_path, 
 
     out = run(cli(work, data_dir, "--config.train.num_steps=30"))
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "checkpoint step 20 is unreadable" in out.stderr
+    assert "checkpoint step 20 is unreadable" in out.stderr and "Traceback" not in out.stderr
     assert "resumed" in out.stderr and "at step 10" in out.stderr
     assert "not saving step 20" in out.stderr
     assert tree_bytes(bad) == before
     ck = ckpt_lib.RunCheckpoints(str(work))
     assert ck.latest_step() == 30
     ck.close()
+
+
+def test_the_aborted_read_filter_passes_every_other_unraisable_error(monkeypatch):
+    """Only the aftermath of an aborted restore is dropped: TensorStore's late callbacks into
+    orbax's closed event loop and asyncio's records of the failed reads."""
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(u.exc_value))
+    ckpt_lib._drop_closed_loop_callbacks()
+    ckpt_lib._drop_closed_loop_callbacks()  # installed once
+    for exc in (RuntimeError("Event loop is closed"), RuntimeError("other"), ValueError("x")):
+        sys.unraisablehook(type("U", (), {"exc_value": exc, "object": None})())
+    assert [str(e) for e in seen] == ["other", "x"]
+    import logging
+    rec = lambda msg: logging.LogRecord("asyncio", logging.ERROR, "", 0, msg, None, None)
+    assert not ckpt_lib._drop_unretrieved_read_errors(rec(
+        "Future exception was never retrieved ... Error reading 'a' in OCDBT database at ..."))
+    assert ckpt_lib._drop_unretrieved_read_errors(rec("Future exception was never retrieved"))
+    assert ckpt_lib._drop_unretrieved_read_errors(rec("Executing <Task> took 0.2 seconds"))
 
 
 def test_an_unwritable_checkpoints_folder_fails_before_the_first_step(tmp_path, data_dir,
