@@ -1,14 +1,16 @@
-"""configs/cpu_grasp.py's recipe on three times the scenes: bread and carrot, 600 demos, batch 128.
+"""configs/cpu_grasp.py's recipe on three times the scenes: 600 demos, batch 128 for 64 epochs.
 
     python -m posa_jax.data.generate --config configs/gpu_grasp.py
     python -m posa_jax.train --config configs/gpu_grasp.py --workdir runs/gpu_grasp
     python -m posa_jax.evaluate --config configs/gpu_grasp.py --checkpoint runs/gpu_grasp
 
 The model and the recipe are configs/cpu_grasp.py's (48 px, the tiny encoders, the grasp
-head in the hand frame, teacher forcing, DART demos, random shifts); only the data (12 demos
-per grid cell and object against its 4: the CPU runs overfit their 177 scenes), the batch and
-the evaluation grow. One device call runs it all: experiments/gpu_grasp.sh. At ffd617b and
-before, the file loaded configs/quickstart.py's recipe (63/100 basic on an H100, docs/grasp.md).
+head in the hand frame, teacher forcing, DART demos, random shifts); the data (12 demos per
+grid cell and object against its 4: the CPU runs overfit their 177 scenes), the batch, the
+epochs (27,282 updates: 91/100 basic on an H200, against 74/100 at 16 epochs; docs/grasp.md)
+and the evaluation grow. experiments/gpu_grasp.sh runs it all; on an H100 the training at 64
+epochs needs a second warm call (the script resumes it). At ffd617b and before, the file
+loaded configs/quickstart.py's recipe (63/100 basic on an H100).
 """
 
 import os
