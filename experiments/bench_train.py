@@ -36,12 +36,12 @@ from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 import posa_jax  # noqa: E402,F401
 from posa_jax import compile_cache  # noqa: E402
 from posa_jax.config import validate_config  # noqa: E402
-from posa_jax.data import resident, rlds  # noqa: E402
+from posa_jax.data import rlds  # noqa: E402
 from posa_jax.jit import nn_jit  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
-                             make_val_loss, open_data, shard_batch)
+                             make_val_loss, open_data, resident_loader, shard_batch)
 from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
 from posa_jax.data.synthetic import make_episodes  # noqa: E402
 
@@ -191,16 +191,10 @@ def bench(args, overrides: list[str]):
 
     # (e) the same loop on the split resident on the device (config.data.loader="device")
     t0 = time.perf_counter()
-    packed = resident.pack(loader.dataset, tokenizer, loader.stats, loader.codec,
-                           int(cfg.model.chunk))
-    dev = resident.ResidentLoader(packed, bs, seed=cfg.seed,
-                                  block_episodes=cfg.data.block_episodes or None,
-                                  sharding=data_sh, data_sharding=repl)
+    dev, result["resident_bytes"] = resident_loader(cfg, loader, tokenizer, bs, data_sh, repl)
     dit = iter(dev)
     jax.block_until_ready(next(dit))
     result["resident_setup_s"] = time.perf_counter() - t0
-    result["resident_bytes"] = packed.nbytes
-    del packed
     result["resident_batches_per_s"], _ = rate(lambda: jax.block_until_ready(next(dit)),
                                                seconds)
     result["resident_loop_steps_per_s"], result["resident_loop_data_wait_fraction"] = loop(

@@ -147,13 +147,26 @@ def open_train_data(config, tokenizer, per_host_batch: int, sharding, data_shard
         if i % every == 0 or i == n:
             print(f"[train] data: {i}/{n} episodes packed", file=sys.stderr)
 
-    packed = resident.pack(ds, tokenizer, ds.stats, host.codec, int(m.chunk), progress)
+    loader, nbytes = resident_loader(config, host, tokenizer, per_host_batch, sharding,
+                                     data_sharding, progress)
+    print(f"[train] data: {loader.num_windows} windows of {len(ds)} episodes on the device "
+          f"({nbytes / 1e9:.2f} GB) in {time.time() - t0:.1f} s", file=sys.stderr)
+    return ds, loader
+
+
+def resident_loader(config, host, tokenizer, per_host_batch: int, sharding, data_sharding,
+                    progress=None):
+    """(``data.resident.ResidentLoader``, its bytes) of the split behind the host loader
+    ``host``: packed with the host loader's codec and statistics, shuffled as ``open_data``
+    shuffles the training split."""
+    from posa_jax.data import resident
+
+    packed = resident.pack(host.dataset, tokenizer, host.stats, host.codec,
+                           int(config.model.chunk), progress)
     loader = resident.ResidentLoader(packed, per_host_batch, seed=config.seed, shuffle=True,
                                      block_episodes=config.data.block_episodes or None,
                                      sharding=sharding, data_sharding=data_sharding)
-    print(f"[train] data: {loader.num_windows} windows of {len(ds)} episodes on the device "
-          f"({packed.nbytes / 1e9:.2f} GB) in {time.time() - t0:.1f} s", file=sys.stderr)
-    return ds, loader
+    return loader, packed.nbytes
 
 
 class Scalars:
