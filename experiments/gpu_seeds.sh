@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Several trainings of configs/gpu_grasp.py side by side on one card (training seeds, the
-# uniform-perception baseline and the recipe's number of updates), on the data that an experiments/gpu_grasp.sh call left on the
-# same warm machine, then each one's evaluation. The rows of PosA against uniform perception
-# (docs/grasp.md); seed 0 of PosA is gpu_grasp.sh's own run.
+# uniform-perception baseline, the number of updates), on the data that an
+# experiments/gpu_grasp.sh call left on the same warm machine, then each one's evaluation. The
+# rows of PosA against uniform perception and of the updates table (docs/grasp.md).
 #
 #   source scripts/device_env.sh && OUT=/tmp/out RUNS="posa:1 uniform:0" bash experiments/gpu_seeds.sh
 #
@@ -25,11 +25,11 @@ declare -A VARIANT=(
   # no anchor supervision at all (focal, contrastive and keypoint losses off) and M = 1: the
   # maps, the keypoints and the grasp head's pooling see untrained anchor logits
   [uniform]="--config.model.refine=none --config.loss.use_anchor_loss=False --config.loss.keypoint_weight=0.0"
-  # the updates: the same batch for 2x and 4x the epochs, or 3x the learning rate
+  # the updates at the config's batch: 16, 32 or 64 epochs, or 16 at 3x the learning rate
+  [e16]="--config.train.num_epochs=16.0"
   [e32]="--config.train.num_epochs=32.0"
   [e64]="--config.train.num_epochs=64.0"
-  [lr3]="--config.optim.lr=3e-3"
-  [b32]="--config.train.batch_size=32"
+  [lr3]="--config.train.num_epochs=16.0 --config.optim.lr=3e-3"
 )
 NAME=gpu_seeds
 source experiments/gpu_stages.sh   # stamp, left, pack
