@@ -11,7 +11,8 @@
 # (seconds for the whole script, default 560), EVAL_RESERVE (seconds kept for the evaluations,
 # default 120), CONDITIONS (default basic), CONFIG_ARGS (--config.* for every step, as in
 # gpu_grasp.sh). The trainings share the card: each gets 1/n of its memory. A second call goes
-# on where the first stopped (each training resumes from its checkpoint).
+# on where the first stopped (each training resumes from its checkpoint; an evaluation with
+# its results.json is not redone).
 set -uo pipefail
 : "${OUT:?set OUT}"
 W=${WORK:-runs/gpu_grasp}
@@ -58,6 +59,7 @@ for cond in ${COND//,/ }; do
     name=${run%%:*}_s${run##*:}
     grep '"finished"' "$R/train_$name.log" 2>/dev/null | tail -n 1 | grep -q true \
       || { stamp "$name: training not finished: run the same call again"; continue; }
+    [ -f "$R/eval_${cond}_$name/results.json" ] && continue   # done by an earlier call
     timeout "$(left)" python -m posa_jax.evaluate --config configs/gpu_grasp.py $A \
       --checkpoint "$W/runs/$name" --conditions "$cond" \
       --output "$R/eval_${cond}_$name" > "$R/eval_${cond}_$name.log" 2>&1 &
