@@ -11,12 +11,14 @@ policy with its chunk-inpainting prefix. Nothing here compiles.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from typing import Any
 
 import jax
 import ml_collections
+import numpy as np
 
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax import policies
@@ -30,7 +32,8 @@ from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
 @dataclasses.dataclass
 class Loaded:
     """A policy ready to roll out. ``arch_key``: policies with the same key share one compiled
-    rollout (the model, the losses and the prefix)."""
+    rollout (the model, the losses, the prefix and the dataset statistics, which the rollout
+    holds as constants)."""
 
     label: str
     policy: Any
@@ -90,9 +93,23 @@ def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
     pol = policies.LearnedPolicy(env, model, stats, replan_every, prefix_steps=prefix[0],
                                  prefix_schedule=prefix[1])
     arch = json.dumps(ckpt_lib.config_to_dict(config)["model"], sort_keys=True) + \
-        json.dumps(config.loss.to_dict(), sort_keys=True, default=str) + f"prefix={prefix}"
+        json.dumps(config.loss.to_dict(), sort_keys=True, default=str) + f"prefix={prefix}" + \
+        f"stats={stats_digest(stats)}"
     label = os.path.basename(os.path.normpath(folder.replace("/export", "")))
     return Loaded(label, pol, params, tokenizer, arch)
+
+
+def stats_digest(stats) -> str:
+    """A digest of a checkpoint's dataset statistics (nested dicts of arrays and numbers): two
+    runs of one architecture trained on different data differ in it, so they do not share a
+    compiled rollout, which bakes the statistics in."""
+    h = hashlib.sha1()
+    for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(stats),
+                             key=lambda kv: jax.tree_util.keystr(kv[0])):
+        a = np.asarray(leaf)
+        h.update(jax.tree_util.keystr(path).encode() + str(a.dtype).encode()
+                 + str(a.shape).encode() + np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
 
 
 def prefix_of(config=None) -> tuple[int, str]:

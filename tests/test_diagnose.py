@@ -255,3 +255,26 @@ def test_prefix_inpainting_keeps_the_committed_actions(tiny_checkpoint):
     plain, _ = fn(params, obs, tokens, key, known, 0 * w)
     np.testing.assert_allclose(plain, jax.jit(pol.chunk)(params, obs, tokens, key)[0],
                                atol=1e-5)
+
+
+def test_runs_on_other_data_do_not_share_a_compiled_rollout(tiny_checkpoint, tmp_path):
+    """The rollout bakes a policy's dataset statistics in, so ``arch_key`` (policies with one
+    key share one compiled rollout in ``evaluate.Evaluator``) holds their digest: the same
+    checkpoint copied with one statistic changed gets another key, an unchanged copy the same."""
+    import shutil
+    from posa_jax import loading
+    from posa_jax.sim.defaults import sim_config
+    from posa_jax.sim.env import GraspEnv
+    sc = sim_config()
+    sc.image_size = 32
+    env = GraspEnv(sc)
+    cfg, folder = loading.load_checkpoint(tiny_checkpoint)
+    same, other = tmp_path / "same", tmp_path / "other"
+    shutil.copytree(folder, same)
+    shutil.copytree(folder, other)
+    stats = json.load(open(other / "norm_stats.json"))
+    stats["state"]["mean"][0] += 0.5
+    json.dump(stats, open(other / "norm_stats.json", "w"))
+    key = loading.build_learned(cfg, folder, env, 10).arch_key
+    assert loading.build_learned(cfg, str(same), env, 10).arch_key == key
+    assert loading.build_learned(cfg, str(other), env, 10).arch_key != key
