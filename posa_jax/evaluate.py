@@ -224,11 +224,29 @@ def _frames_fit(env: GraspEnv, evaluator: Evaluator, trials: int) -> bool:
     return evaluator.num_steps * batch * 2 * size * size * 3 <= INLINE_FRAMES_BYTES
 
 
+_EVALUATORS: dict = {}   # (sim config, max_batch) -> (env, Evaluator): its compiled rollouts
+_KEEP_EVALUATORS = 4
+
+
+def evaluator_for(sim, max_batch: int) -> tuple[GraspEnv, Evaluator]:
+    """The env and ``Evaluator`` of a world (``config.sim``) and batch, kept for the process:
+    the next ``evaluate`` call in it (seeds and variants of one table) reuses the rollouts it
+    compiled (a rollout's key holds the policy's architecture, prefix, replanning and dataset
+    statistics: ``loading.Loaded``). The last ``_KEEP_EVALUATORS`` worlds are kept."""
+    key = (sim.to_json(), int(max_batch))
+    if key not in _EVALUATORS:
+        while len(_EVALUATORS) >= _KEEP_EVALUATORS:
+            _EVALUATORS.pop(next(iter(_EVALUATORS)))
+        env = GraspEnv(sim)
+        _EVALUATORS[key] = (env, Evaluator(env, int(sim.episode_length), int(max_batch)))
+    return _EVALUATORS[key]
+
+
 def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
              output: str, videos: int = 0) -> dict:
     from posa_jax import viz
-    env = GraspEnv(config.sim)
     ev = config.eval
+    env, evaluator = evaluator_for(config.sim, int(ev.max_batch))
     prefix = prefix_of(config)
     resolved = [resolve_policy(c, env, int(ev.replan_every), prefix)  # no compile
                 for c in checkpoints]
@@ -238,7 +256,8 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
                 r.policy.blank_images = True
                 r.label += "_blank"
             r.arch_key += "blank"
-    evaluator = Evaluator(env, int(config.sim.episode_length), int(ev.max_batch))
+    for r in resolved:  # the policy's replanning period is compiled into its rollout
+        r.arch_key += f"replan={int(ev.replan_every)}"
     os.makedirs(output, exist_ok=True)
     results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
                              replan_every=int(ev.replan_every),
