@@ -12,7 +12,9 @@ import tempfile
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 if "POSA_TEST_XLA_CACHE" not in os.environ:  # the first process (pytest-xdist: the controller)
     os.environ["POSA_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="posa_test_xla_")
+    os.environ["POSA_TEST_SHARED"] = tempfile.mkdtemp(prefix="posa_test_shared_")
     atexit.register(shutil.rmtree, os.environ["POSA_TEST_XLA_CACHE"], True)
+    atexit.register(shutil.rmtree, os.environ["POSA_TEST_SHARED"], True)
 os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["POSA_TEST_XLA_CACHE"]
 
 import posa_jax  # noqa: E402,F401  (sets XLA_FLAGS for MJX on CPU)
@@ -25,18 +27,28 @@ import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory):
+def tiny_checkpoint():
     """A tiny-config run trained for 2 steps on 4 synthetic 32 px episodes (32 px matches the
     simulator at image_size=32), with relative action chunks (as in the GPU configs) so the
     loader, the statistics and ``LearnedPolicy`` run that path end to end; its dataset is
     ``<run>/../data``. Its world (``config.sim``) has one object slot, the target alone, so the
-    MJX programs its users compile (diagnose's closed loop, the notebook) are the smaller ones."""
+    MJX programs its users compile (diagnose's closed loop, the notebook) are the smaller ones.
+    Trained once per session: the first pytest-xdist worker to ask trains it under a file lock
+    in the session's shared folder, the others find it there (no test writes into it)."""
+    import fcntl
     from posa_jax.train import train
     from tests.synthetic import tiny_run_config
-    root = tmp_path_factory.mktemp("tiny_run")
-    summary = train(tiny_run_config(str(root / "data")), str(root / "run"), progress=False)
-    assert summary["finished"]
-    return str(root / "run")
+    root = os.path.join(os.environ["POSA_TEST_SHARED"], "tiny_run")
+    os.makedirs(root, exist_ok=True)
+    done = os.path.join(root, "done")
+    with open(os.path.join(root, "lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not os.path.exists(done):
+            summary = train(tiny_run_config(os.path.join(root, "data")),
+                            os.path.join(root, "run"), progress=False)
+            assert summary["finished"]
+            open(done, "w").close()
+    return os.path.join(root, "run")
 
 
 @pytest.fixture(scope="module")

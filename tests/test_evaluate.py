@@ -38,8 +38,13 @@ def run(evaluator, env, spec):
     return metrics
 
 
-def test_expert_succeeds_and_random_fails_through_the_same_path(evaluator, env):
-    expert = run(evaluator, env, "expert")
+@pytest.fixture(scope="module")
+def expert(evaluator, env):
+    """The expert's per-episode metrics on the module's trials (one rollout for the tests)."""
+    return run(evaluator, env, "expert")
+
+
+def test_expert_succeeds_and_random_fails_through_the_same_path(evaluator, env, expert):
     n = expert["success"].size
     assert n == TRIALS * len(objects.TRAIN_NAMES)
     assert expert["success"].mean() >= 0.9, expert["success"]
@@ -96,11 +101,10 @@ def test_bad_input_is_refused_before_compiling(tmp_path, env):
         loading.resolve_policy(str(tmp_path), env, 10)
 
 
-def test_results_table_and_plots(tmp_path, evaluator, env):
+def test_results_table_and_plots(tmp_path, expert):
     from posa_jax import viz
-    m = run(evaluator, env, "expert")
     res = dict(meta=dict(conditions=["basic"]), policies={"expert": {
-        "basic": E.summarize(m, None, 1.0)}})
+        "basic": E.summarize(expert, None, 1.0)}})
     json.dumps(res)
     table = viz.results_table(res)
     assert "| expert |" in table and "[" in table
