@@ -247,6 +247,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
         raise ValueError(f"config.train.batch_size={gbs} is not divisible by the {n_dev} devices "
                          f"of the data mesh; use a multiple of {n_dev}")
     per_host = gbs // jax.process_count()
+    startup = {"imports": process_seconds()}  # phase -> seconds since the process started
     tokenizer = make_tokenizer(config)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
@@ -259,11 +260,14 @@ def _train(config, workdir: str, progress: bool) -> dict:
     except ValueError as err:  # no val split, or too few windows for one batch
         print(f"[train] no validation: {err}", file=sys.stderr)
     changed = ckpt_lib.check_workdir(workdir, config, stats)  # writes nothing yet
+    startup["data"] = process_seconds()
 
     model, params = build_model_and_params(config, tokenizer)
+    startup["params"] = process_seconds()
     tx = make_optimizer(config.optim, params)
     state = initial_state(params, tx, config.seed, repl,
                           ema=float(config.train.ema_decay) > 0)
+    startup["state"] = process_seconds()
     step_fn = nn_jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
                      out_shardings=(repl, repl), donate_argnums=0)
 
@@ -283,6 +287,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
             print("[train] settings changed since the last run of this workdir (training "
                   "goes on with the new ones):\n  " + "\n  ".join(changed), file=sys.stderr)
     ckpt_lib.write_run_files(workdir, config, stats)  # only once the restore has succeeded
+    startup["restore"] = process_seconds()
     total = config.train.num_steps
     scalars = Scalars(workdir, config)
     it = iter(loader)
@@ -316,9 +321,13 @@ def _train(config, workdir: str, progress: bool) -> dict:
             state, metrics = step_fn(state, batch)
             if first_step_s is None:
                 jax.block_until_ready(metrics)
-                first_step_s = process_seconds()
+                first_step_s = startup["first_step"] = process_seconds()
+                phases, last = [], 0.0
+                for k, v in startup.items():
+                    phases.append(f"{k} {v - last:.1f}")
+                    last = v
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
-                      "started", file=sys.stderr)
+                      f"started ({', '.join(phases)} s)", file=sys.stderr)
             if pending is not None:
                 _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
                                waits)
@@ -367,7 +376,8 @@ def _train(config, workdir: str, progress: bool) -> dict:
     summary = dict(workdir=os.path.abspath(workdir), steps=stopped_at or total,
                    finished=stopped_at is None, resumed_from=start,
                    export=export, devices=n_dev, seconds=time.time() - t0,
-                   first_step_seconds=first_step_s, loader=type(loader).__name__,
+                   first_step_seconds=first_step_s, startup_seconds=startup,
+                   loader=type(loader).__name__,
                    last=history[-1] if history else None)
     ckpt_lib.write_json(history_path, history)
     return summary

@@ -70,6 +70,11 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed" in again.stderr and "the device loader" in again.stderr
     assert "first step done" in again.stderr
+    summary = json.loads(again.stdout)   # the first step's time, phase by phase
+    phases = summary["startup_seconds"]
+    assert list(phases) == ["imports", "data", "params", "state", "restore", "first_step"]
+    assert list(phases.values()) == sorted(phases.values())
+    assert phases["first_step"] == summary["first_step_seconds"]
     a, b = final_params(tmp_path / "ref"), final_params(work)
     leaves_a, leaves_b = [np.asarray(x) for x in jax_leaves(a)], [np.asarray(x) for x in
                                                                   jax_leaves(b)]
