@@ -38,18 +38,29 @@ compgen -G "$W/data/*/*/episodes.json" > /dev/null \
   || { stamp "no data under $W/data: run experiments/gpu_grasp.sh on this machine first"; pack; exit 1; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>&1
 git rev-parse HEAD > "$R/commit.txt" 2>/dev/null || true
+for run in $RUNS; do
+  v=${run%%:*}
+  [ -n "${VARIANT[$v]+x}" ] || { stamp "unknown variant $v (valid: ${!VARIANT[*]})"; pack; exit 1; }
+done
 n=$(wc -w <<< "$RUNS")
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))")
-ts=${TRAIN_SECONDS:-$(( $(left) - ${EVAL_RESERVE:-120} ))}
+# max_seconds counts from a training's first step: its start-up (imports, packing the split,
+# compiles) and its last save come on top, STARTUP seconds (default 75)
+ts=${TRAIN_SECONDS:-$(( $(left) - ${EVAL_RESERVE:-120} - ${STARTUP:-75} ))}
 stamp "train $n runs side by side (at most $ts s each; memory fraction $XLA_PYTHON_CLIENT_MEM_FRACTION)"
+# a copy of the logs into $OUT every minute, so a call cut short still returns how far they got
+( while sleep 60; do snapshot; done ) &
+snapshots=$!
+pids=()
 for run in $RUNS; do
   v=${run%%:*} s=${run##*:} name=${run%%:*}_s${run##*:}
-  [ -n "${VARIANT[$v]+x}" ] || { stamp "unknown variant $v (valid: ${!VARIANT[*]})"; pack; exit 1; }
   python -m posa_jax.train --config configs/gpu_grasp.py --workdir "$W/runs/$name" $A \
     ${VARIANT[$v]} --config.seed="$s" --config.data.dir="$W/data" \
     --config.train.max_seconds="$ts" >> "$R/train_$name.log" 2>&1 &
+  pids+=($!)
 done
-wait
+wait "${pids[@]}"
+kill "$snapshots" 2>/dev/null
 stamp "trainings done"
 pack
 for cond in ${COND//,/ }; do

@@ -6,6 +6,10 @@
 t0=$(date +%s)
 stamp() { echo "[$NAME +$(( $(date +%s) - t0 ))s] $*" | tee -a "$R/timeline.log"; }
 left() { echo $(( ${BUDGET:-560} - ($(date +%s) - t0) )); }
+# snapshot: $OUT/$NAME.tgz of the results as they are, logs untouched (safe while they grow)
+snapshot() { cp "$R/timeline.log" "$OUT/" 2>/dev/null
+             tar -C "$W/results" -czf "$OUT/$NAME.tgz.part" "$NAME" 2>/dev/null \
+               && mv "$OUT/$NAME.tgz.part" "$OUT/$NAME.tgz"; }
 pack() { for f in "$R"/*.log; do [ -f "$f" ] && tr '\r' '\n' < "$f" > "$f.txt" && mv "$f.txt" "$f"; done
          cp "$R/timeline.log" "$OUT/"
          tar -C "$W/results" -czf "$OUT/$NAME.tgz.part" "$NAME" && mv "$OUT/$NAME.tgz.part" "$OUT/$NAME.tgz"; }
