@@ -51,13 +51,34 @@ stamp "train $n runs side by side (at most $ts s each; memory fraction $XLA_PYTH
 # a copy of the logs into $OUT every minute, so a call cut short still returns how far they got
 ( while sleep 60; do snapshot; done ) &
 snapshots=$!
-pids=()
-for run in $RUNS; do
-  v=${run%%:*} s=${run##*:} name=${run%%:*}_s${run##*:}
+# the first run of each variant starts alone and compiles; the others start once it has taken
+# its first step and load its programs from the compile cache (six runs compiling at once on
+# a bare H100 took 260 s to their first steps, against 29 s from the cache)
+pids=() firsts=() seen=" "
+start_run() {
+  local v=${1%%:*} s=${1##*:} name=${1%%:*}_s${1##*:}
   python -m posa_jax.train --config configs/gpu_grasp.py --workdir "$W/runs/$name" $A \
     ${VARIANT[$v]} --config.seed="$s" --config.data.dir="$W/data" \
     --config.train.max_seconds="$ts" >> "$R/train_$name.log" 2>&1 &
   pids+=($!)
+}
+for run in $RUNS; do
+  v=${run%%:*}
+  [[ "$seen" == *" $v "* ]] && continue
+  seen+="$v "
+  start_run "$run"
+  firsts+=("$run:${pids[-1]}")
+done
+for f in "${firsts[@]}"; do   # until each first run has stepped (or stopped)
+  name=${f%:*} pid=${f##*:}
+  name=${name%%:*}_s${name##*:}
+  while kill -0 "$pid" 2>/dev/null && ! grep -q "first step done" "$R/train_$name.log" \
+      && [ "$(left)" -gt 0 ]; do sleep 2; done
+done
+started=" ${firsts[*]%:*} "
+stamp "the first run of each variant has stepped (or stopped): starting the other $(( n - ${#firsts[@]} ))"
+for run in $RUNS; do
+  [[ "$started" == *" $run "* ]] || start_run "$run"
 done
 wait "${pids[@]}"
 kill "$snapshots" 2>/dev/null
