@@ -4,7 +4,7 @@ trials on held-out seeds.
 
     python -m posa_jax.quickstart --config configs/oracle.py --workdir runs/oracle
 
-About 5 minutes on 2 cores (1.5 to generate, 3 to train, 0.5 to evaluate). No perception is
+About 6 minutes on 2 cores (1.5 to generate, 3.5 to train, 1.5 to evaluate). No perception is
 asked of it: the anchor maps, keypoints and the grasp head are off and the token carries where
 to grasp. So it grasps only if the flow transformer, the end-effector actions, their per-step
 normalisation, the IK execution and the closed-loop evaluation all work. tests/test_oracle.py

@@ -4,7 +4,7 @@ evaluation on held-out seeds), and the oracle must grasp in at least half of its
 the flow transformer, the end-effector actions, the IK execution and the evaluation work apart
 from perception.
 
-It takes about 5 minutes on 2 cores, more than the suite's 20-minute budget leaves, so it runs
+It takes about 6 minutes on 2 cores, more than the suite's 20-minute budget leaves, so it runs
 on request:
 
     POSA_SLOW_TESTS=1 bash scripts/test.sh tests/test_oracle.py
@@ -19,7 +19,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.mark.skipif(os.environ.get("POSA_SLOW_TESTS") != "1",
-                    reason="about 5 min on 2 cores; POSA_SLOW_TESTS=1 runs it")
+                    reason="about 6 min on 2 cores; POSA_SLOW_TESTS=1 runs it")
 def test_the_oracle_grasps(tmp_path):
     from posa_jax import quickstart
     from posa_jax.config import load_config_file
