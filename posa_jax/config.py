@@ -195,6 +195,8 @@ def base_config() -> ml_collections.ConfigDict:
     t.ema_decay = 0.0              # > 0: an EMA of the weights is kept and exported
     t.shift_pixels = 0             # > 0: random-shift augmentation by up to this many pixels
     t.strict_resume = False        # True: stop at an unreadable checkpoint (no fallback)
+    t.steps_per_dispatch = 1       # > 1: that many steps in one compiled lax.scan (fewer launches)
+    t.metrics_lag = 4              # steps the host queues before it reads a step's metrics
     return c
 
 
@@ -316,6 +318,9 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if m.action_mode not in ACTION_MODES:
         raise ValueError(f"config.model.action_mode={m.action_mode!r}; valid: "
                          f"{', '.join(ACTION_MODES)}")
+    for key in ("steps_per_dispatch", "metrics_lag"):
+        if int(cfg.train.get(key, 1)) < 1:
+            raise ValueError(f"config.train.{key}={cfg.train[key]!r} must be >= 1")
     if not 0.0 <= cfg.train.ema_decay < 1.0:
         raise ValueError(f"config.train.ema_decay={cfg.train.ema_decay!r} must be in [0, 1) "
                          f"(0: no EMA)")

@@ -14,6 +14,7 @@ uninterrupted one. Scalars go to TensorBoard event files in ``<workdir>/tb`` (an
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import math
@@ -33,7 +34,8 @@ from posa_jax.data.windows import WindowLoader
 from posa_jax.jit import nn_jit
 from posa_jax.models import policy as policy_lib
 from posa_jax.tokenizer import make_tokenizer
-from posa_jax.training import init_train_state, make_optimizer, make_train_step
+from posa_jax.training import (init_train_state, make_multi_step, make_optimizer,
+                               make_train_step)
 
 
 class NonFiniteLoss(RuntimeError):
@@ -247,7 +249,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
         raise ValueError(f"config.train.batch_size={gbs} is not divisible by the {n_dev} devices "
                          f"of the data mesh; use a multiple of {n_dev}")
     per_host = gbs // jax.process_count()
-    startup = {"imports": process_seconds()}  # phase -> seconds since the process started
+    startup = {"start": process_seconds()}  # phase -> seconds since the process started
     tokenizer = make_tokenizer(config)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
@@ -268,8 +270,12 @@ def _train(config, workdir: str, progress: bool) -> dict:
     state = initial_state(params, tx, config.seed, repl,
                           ema=float(config.train.ema_decay) > 0)
     startup["state"] = process_seconds()
-    step_fn = nn_jit(make_train_step(model, config, tx), in_shardings=(repl, data_sh),
-                     out_shardings=(repl, repl), donate_argnums=0)
+    step_fn_raw = make_train_step(model, config, tx)
+    step_fn = nn_jit(step_fn_raw, in_shardings=(repl, data_sh), out_shardings=(repl, repl),
+                     donate_argnums=0)
+    # config.train.steps_per_dispatch > 1: that many steps in one compiled lax.scan over a
+    # stacked batch [k, B, ...] (compiled at its first use)
+    multi_fn, stacked_sh = None, NamedSharding(mesh, PartitionSpec(None, "data"))
 
     eval_fn = make_val_loss(model)
 
@@ -301,13 +307,25 @@ def _train(config, workdir: str, progress: bool) -> dict:
     history_path = os.path.join(workdir, "train_history.json")
     history = ckpt_lib.read_json(history_path) if start and os.path.exists(history_path) else []
     history = [h for h in history if h["step"] <= start]
-    pending = None  # metrics of the previous step, read one step late to keep the device busy
+    # metrics are read ``metrics_lag`` steps late (a non-finite loss is caught then), so the
+    # host queues that many steps ahead of the device
+    lag = max(1, int(config.train.metrics_lag))
+    pending: collections.deque = collections.deque()
+
+    def log_pending(keep: int) -> None:
+        while len(pending) > keep:
+            _check_and_log(pending.popleft(), scalars, bar, history, config, t0, seen, gbs,
+                           last_good, waits)
+
     first_step_s = None  # time to the first step, from the process's start
+    k = int(config.train.steps_per_dispatch)
+    step = start
     try:
-        for step in range(start, total):
+        while step < total:
+            n = dispatch_length(step, total, k, int(config.train.checkpoint_every))
             tw = time.time()
             try:
-                batch = next(it)
+                batch = next(it) if n == 1 else next_batches(loader, it, n)
             except rlds.DatasetReadError:
                 if step > (last_good or 0) and step not in ckpts.unreadable_steps:
                     ckpts.save(step, state, position, {"step": step, "time": time.time()})
@@ -316,29 +334,33 @@ def _train(config, workdir: str, progress: bool) -> dict:
                           "from there", file=sys.stderr)
                 raise
             waits["data_s"] += time.time() - tw
-            batch = shard_batch(batch, data_sh)
             position = loader.state_dict()
-            state, metrics = step_fn(state, batch)
+            if n == 1:
+                state, metrics = step_fn(state, shard_batch(batch, data_sh))
+                pending.append((step, metrics))
+            else:
+                if multi_fn is None:
+                    multi_fn = nn_jit(make_multi_step(step_fn_raw), donate_argnums=0,
+                                      in_shardings=(repl, stacked_sh),
+                                      out_shardings=(repl, repl))
+                state, metrics = multi_fn(state, shard_batch(batch, stacked_sh))
+                rows = _Rows(metrics)
+                pending.extend((step + i, rows.at(i)) for i in range(n))
             if first_step_s is None:
                 jax.block_until_ready(metrics)
                 first_step_s = startup["first_step"] = process_seconds()
                 phases, last = [], 0.0
-                for k, v in startup.items():
-                    phases.append(f"{k} {v - last:.1f}")
+                for key, v in startup.items():
+                    phases.append(f"{key} {v - last:.1f}")
                     last = v
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
                       f"started ({', '.join(phases)} s)", file=sys.stderr)
-            if pending is not None:
-                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
-                               waits)
-            pending = (step, metrics)
-            seen += 1
-            done = step + 1
+            seen += n
+            done = step = step + n
+            log_pending(lag)
             out_of_time = 0 < config.train.max_seconds < time.time() - t0
             if done % config.train.checkpoint_every == 0 or done == total or out_of_time:
-                _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
-                               waits)
-                pending = None
+                log_pending(0)
                 if done in ckpts.unreadable_steps:  # an unreadable step of an earlier run
                     print(f"[train] not saving step {done}: its unreadable checkpoint is still "
                           "in the way (see above)", file=sys.stderr)
@@ -350,10 +372,10 @@ def _train(config, workdir: str, progress: bool) -> dict:
                                                or done == total):
                     vl, vm = evaluate_loss(eval_fn, state, val_loader, data_sh,
                                            config.train.val_batches)
-                    scalars.write(done, {"val/loss": vl, **{f"val/{k}": v
-                                                             for k, v in vm.items()}})
+                    scalars.write(done, {"val/loss": vl, **{f"val/{key}": v
+                                                             for key, v in vm.items()}})
                     history.append({"step": done, "val_loss": vl,
-                                    **{f"val_{k}": v for k, v in vm.items()}})
+                                    **{f"val_{key}": v for key, v in vm.items()}})
                     if math.isfinite(vl):
                         ckpts.save_best(done, state.eval_params, vl)
                 if out_of_time:
@@ -362,9 +384,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                           f"step {done} (run the same command again to continue)",
                           file=sys.stderr)
                     break
-        if pending is not None:
-            _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
-                           waits)
+        log_pending(0)
     finally:
         ckpts.wait()
         ckpts.close()
@@ -383,9 +403,51 @@ def _train(config, workdir: str, progress: bool) -> dict:
     return summary
 
 
+def dispatch_length(step: int, total: int, k: int, checkpoint_every: int) -> int:
+    """Steps the next dispatch takes from ``step``: ``k`` when the k-aligned block of k steps
+    that starts there ends before the next checkpoint and ``total``, else 1. A function of the
+    step alone, so a resumed run dispatches exactly as an uninterrupted one."""
+    if k <= 1 or step % k:
+        return 1
+    return k if step + k <= total and (step % checkpoint_every) + k <= checkpoint_every else 1
+
+
+def next_batches(loader, it, n: int) -> dict:
+    """The loader's next ``n`` batches stacked [n, B, ...]: one gather on the device for the
+    resident loader (``take``), else ``n`` host batches stacked."""
+    if hasattr(loader, "take"):
+        return loader.take(n)
+    batches = [next(it) for _ in range(n)]
+    return {key: np.stack([b[key] for b in batches]) for key in batches[0]}
+
+
+class _Rows:
+    """The metrics [n] of a multi-step dispatch, fetched to the host once, read row by row."""
+
+    def __init__(self, metrics):
+        self.metrics, self.host = metrics, None
+
+    def at(self, i: int) -> "_Row":
+        return _Row(self, i)
+
+
+class _Row:
+    """Row ``i`` of a ``_Rows``: ``load()`` gives its dict of numpy scalars."""
+
+    def __init__(self, rows: _Rows, i: int):
+        self.rows, self.i = rows, i
+
+    def load(self) -> dict:
+        if self.rows.host is None:
+            self.rows.host = jax.device_get(self.rows.metrics)
+        return {key: v[self.i] for key, v in self.rows.host.items()}
+
+
 def _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
                    waits):
     step, metrics = pending
+    if isinstance(metrics, _Row):
+        metrics = metrics.load()
     loss = float(metrics["loss"])
     if not math.isfinite(loss):
         where = f"step {last_good}" if last_good else "none saved yet"

@@ -12,6 +12,7 @@
   validated, kept as best and exported.
 - The step's randomness is ``fold_in(state.rng, state.step)``: a resumed run draws exactly the
   numbers an uninterrupted one would.
+- ``make_multi_step``: k steps in one compiled ``lax.scan`` (``config.train.steps_per_dispatch``).
 """
 
 from __future__ import annotations
@@ -112,3 +113,13 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
         return new, metrics
 
     return step
+
+
+def make_multi_step(step: Callable[[TrainState, dict], tuple[TrainState, dict]]
+                    ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+    """``step`` (``make_train_step``'s) over a stacked batch [k, B, ...]: k steps in one
+    ``lax.scan``, one dispatch; returns (state, metrics [k])."""
+    def multi(state: TrainState, batches: dict):
+        return jax.lax.scan(step, state, batches)
+
+    return multi

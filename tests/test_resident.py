@@ -73,6 +73,22 @@ def test_device_loader_resumes_from_either_loaders_position(written):
     assert not np.array_equal(other[0]["ee_pos"], want[0]["ee_pos"])
 
 
+def test_take_stacks_the_iterators_next_batches(written):
+    """``take(n)`` (several train steps per dispatch): the next n batches of the iterator,
+    stacked [n, B, ...], across an epoch boundary, with the position moved past them; the
+    iterator goes on from there."""
+    host, dev, _ = loaders(written)
+    n = len(host)
+    want = take(iter(host), n + 3)
+    it = iter(dev)
+    first = take(it, n - 2)
+    stacked = jax.device_get(dev.take(3))                 # the last 2 of epoch 0, 1 of epoch 1
+    assert (dev.state_dict()["epoch"], dev.state_dict()["index"]) == (1, dev.batch_size)
+    rows = [{k: v[i] for k, v in stacked.items()} for i in range(3)]
+    assert_same(want[:n + 2], first + rows + take(it, 1))
+    host.close()
+
+
 def test_augmentation_on_device_batches_is_deterministic_per_seed(written):
     _, dev, _ = loaders(written)
     batch = next(iter(dev))

@@ -46,16 +46,29 @@ def final_params(workdir):
     return params
 
 
+def test_dispatch_lengths_closed_form():
+    """Four steps per dispatch where a 4-aligned block ends before the next checkpoint (every
+    10) and the end (at 22), single steps elsewhere."""
+    from posa_jax.train import dispatch_length
+    lengths, step = [], 0
+    while step < 22:
+        lengths.append(dispatch_length(step, 22, 4, 10))
+        step += lengths[-1]
+    assert lengths == [4, 4, 1, 1, 1, 1, 4, 4, 1, 1]
+    assert {dispatch_length(s, 22, 1, 10) for s in range(22)} == {1}
+
+
 def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
-    """The reference run reads its windows with the host loader (the CPU default), the killed
-    run and its resume from the split resident on the device: the same final weights."""
+    """The reference run reads its windows with the host loader (the CPU default), one step
+    per dispatch; the killed run and its resume read the split resident on the device, four
+    steps per dispatch where the checkpoints allow (``lax.scan``): the same final weights."""
     ref = run(cli(tmp_path / "ref", data_dir))
     assert ref.returncode == 0, ref.stderr[-3000:]
     assert "the host loader (no accelerator memory" in ref.stderr
-    resident = "--config.data.loader=device"
+    resident = ["--config.data.loader=device", "--config.train.steps_per_dispatch=4"]
 
     work = tmp_path / "killed"
-    proc = subprocess.Popen(cli(work, data_dir, resident), cwd=ROOT, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(cli(work, data_dir, *resident), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     ckpt10 = work / "checkpoints" / "10"
     deadline = time.time() + 600
@@ -66,13 +79,13 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert not (work / "export").exists()
 
-    again = run(cli(work, data_dir, resident))
+    again = run(cli(work, data_dir, *resident))
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed" in again.stderr and "the device loader" in again.stderr
     assert "first step done" in again.stderr
     summary = json.loads(again.stdout)   # the first step's time, phase by phase
     phases = summary["startup_seconds"]
-    assert list(phases) == ["imports", "data", "params", "state", "restore", "first_step"]
+    assert list(phases) == ["start", "data", "params", "state", "restore", "first_step"]
     assert list(phases.values()) == sorted(phases.values())
     assert phases["first_step"] == summary["first_step_seconds"]
     a, b = final_params(tmp_path / "ref"), final_params(work)

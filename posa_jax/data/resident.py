@@ -19,7 +19,8 @@ flat step-major arrays (``Packed``; N steps, E episodes, C cameras)::
 ``windows.epoch_order``; the chunks are the host's, bit for bit: XLA's arithmetic may differ
 from numpy's in the last bit, so the codec runs once on the host at packing). Per
 batch the host dispatches one compiled gather with one int32 scalar; the epoch's order (N
-int32) goes to the device once per epoch. Its position (``state_dict``) is the host loader's,
+int32) goes to the device once per epoch. ``take(n)`` gathers the next n batches stacked, for
+several train steps in one dispatch (``config.train.steps_per_dispatch``). Its position (``state_dict``) is the host loader's,
 so a checkpoint resumes under either loader.
 
 ``choose_loader`` picks between the two (``config.data.loader``), from ``estimate_bytes``.
@@ -159,8 +160,17 @@ class ResidentLoader(windows.Position):
             lambda arrays, order, at: gather(
                 arrays, jax.lax.dynamic_slice(order, (at,), (b,)), k),
             out_shardings=sharding)
+        stacked = jax.sharding.NamedSharding(
+            sharding.mesh, jax.sharding.PartitionSpec(None, *sharding.spec)) \
+            if isinstance(sharding, jax.sharding.NamedSharding) else None
+        self._gather_stacked = jax.jit(
+            lambda arrays, flat: jax.tree.map(
+                lambda x: x.reshape(flat.shape + x.shape[1:]),
+                gather(arrays, flat.reshape(-1), k)),
+            out_shardings=stacked)
         self._epoch, self._index = 0, 0
         self._order: tuple[int, Any] | None = None
+        self._host_order: tuple[int, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return self.num_windows // self.batch_size
@@ -176,6 +186,25 @@ class ResidentLoader(windows.Position):
             flat = (self._offsets[eps] + ts).astype(np.int32)
             self._order = (epoch, jax.device_put(flat))
         return self._order[1]
+
+    def take(self, n: int) -> dict:
+        """The next ``n`` batches of the iterator, stacked [n, B, ...] by one gather (their
+        flat indices, n x B int32, go to the device), the position moved past them; an epoch
+        ends and the next begins inside the n as the iterator's would."""
+        end = len(self) * self.batch_size
+        rows = []
+        for _ in range(int(n)):
+            if self._index >= end:
+                self._epoch, self._index = self._epoch + 1, 0
+            if self._host_order is None or self._host_order[0] != self._epoch:
+                eps, ts = windows.epoch_order(self.episode_lengths, self._epoch, self.seed,
+                                              self.shuffle, self.block_episodes)
+                self._host_order = (self._epoch, (self._offsets[eps] + ts).astype(np.int32))
+            rows.append(self._host_order[1][self._index:self._index + self.batch_size])
+            self._index += self.batch_size
+            if self._index >= end:
+                self._epoch, self._index = self._epoch + 1, 0
+        return self._gather_stacked(self.arrays, np.stack(rows))
 
     def _batches(self) -> Iterator[dict]:
         end = len(self) * self.batch_size
@@ -194,7 +223,7 @@ class ResidentLoader(windows.Position):
         return self._batches()
 
     def close(self) -> None:
-        self._order = None
+        self._order = self._host_order = None
 
 
 def choose_loader(mode: str, need_bytes: int, budget_bytes: int, processes: int = 1
