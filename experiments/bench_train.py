@@ -14,7 +14,10 @@ through the real writer, opens it with the real loader, and measures, in this or
     step's loss), steps/s, and the share of the loop spent waiting for data;
 (e) the same loop on the split resident on the device (``posa_jax.data.resident``,
     ``config.data.loader="device"``): its set-up, the gather alone, the loop, and both loops
-    as a share of (b).
+    as a share of (b);
+(f) ``--dispatch`` steps per dispatch (``config.train.steps_per_dispatch``, one ``lax.scan``):
+    its compile, the scan alone on one stacked batch (the device's rate without the host's
+    per-step dispatches), and the loop over ``ResidentLoader.take``.
 The slowest of (b) and (c) bounds (d); the JSON says which. ``--quick`` shrinks the run for a CPU.
 ``--config.<key>=<value>`` overrides the config as in ``posa_jax.train`` (the JSON records them).
 """
@@ -29,6 +32,7 @@ import time
 
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
@@ -42,7 +46,7 @@ from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
                              make_val_loss, open_data, resident_loader, shard_batch)
-from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
+from posa_jax.training import make_multi_step, make_optimizer, make_train_step  # noqa: E402
 from posa_jax.data.synthetic import make_episodes  # noqa: E402
 
 
@@ -64,6 +68,7 @@ def main(argv=None):
     flags.DEFINE_integer("length", 100, "steps per synthetic episode")
     flags.DEFINE_float("seconds", 10.0, "time per measurement")
     flags.DEFINE_bool("quick", False, "a small CPU run")
+    flags.DEFINE_integer("dispatch", 8, "steps per dispatch of stage (f); 0 skips it")
     overrides = [a for a in argv[1:] if a.startswith("--config.")]
     app.run(lambda _: bench(flags.FLAGS, overrides), argv=argv)
 
@@ -163,18 +168,24 @@ def bench(args, overrides: list[str]):
           f"{result['loader_copy_batches_per_s']:.1f}")
 
     # (d) the training loop
-    def loop(next_batch):
-        """(steps/s, data-wait share) of posa_jax.train's loop over ``next_batch``."""
-        waited, pending, n, t0 = 0.0, None, 0, time.perf_counter()
+    lag = max(1, int(cfg.train.metrics_lag))
+
+    def loop(next_batch, fn=None, steps=1):
+        """(steps/s, data-wait share) of posa_jax.train's loop over ``next_batch``: each
+        dispatch's loss read ``metrics_lag`` steps late; ``fn`` takes ``steps`` per call."""
+        fn = fn or step_fn
+        waited, pending, n, t0 = 0.0, [], 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
             w = time.perf_counter()
             b = next_batch()
             waited += time.perf_counter() - w
-            box["state"], m = step_fn(box["state"], b)
-            if pending is not None:
-                float(pending["loss"])
-            pending, n = m, n + 1
-        float(pending["loss"])
+            box["state"], m = fn(box["state"], b)
+            pending.append(m)
+            n += steps
+            while len(pending) * steps > lag:
+                np.asarray(pending.pop(0)["loss"])  # a copy to the host, no device op
+        for m in pending:
+            np.asarray(m["loss"])
         elapsed = time.perf_counter() - t0
         return n / elapsed, waited / elapsed
 
@@ -204,7 +215,6 @@ def bench(args, overrides: list[str]):
                                               / result["device_step_per_s"])
     result["host_loop_vs_device_step"] = (result["loop_steps_per_s"]
                                           / result["device_step_per_s"])
-    loader.close()
     save()
     log(f"resident split ({result['resident_bytes'] / 1e9:.2f} GB, set up in "
         f"{result['resident_setup_s']:.1f} s): gather {result['resident_batches_per_s']:.0f} "
@@ -212,6 +222,38 @@ def bench(args, overrides: list[str]):
         f"({result['resident_loop_samples_per_s']:.0f} samples/s), "
         f"{100 * result['resident_loop_vs_device_step']:.0f}% of the device step alone "
         f"(host loader: {100 * result['host_loop_vs_device_step']:.0f}%)")
+
+    # (f) several steps per dispatch (config.train.steps_per_dispatch): one lax.scan over a
+    # stacked batch gathered in one call; alone on one stacked batch, then in the loop
+    k = int(args.dispatch)
+    if k > 1:
+        multi = nn_jit(make_multi_step(make_train_step(model, cfg, tx)), donate_argnums=0,
+                       in_shardings=(repl, NamedSharding(mesh, PartitionSpec(None, "data"))),
+                       out_shardings=(repl, repl))
+        stacked = dev.take(k)
+        t0 = time.perf_counter()
+        box["state"], m = multi(box["state"], stacked)
+        jax.block_until_ready(m)
+        result["dispatch_steps"] = k
+        result["compile_multi_step_s"] = time.perf_counter() - t0
+        calls, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            box["state"], m = multi(box["state"], stacked)
+            calls += 1
+        jax.block_until_ready(m)
+        result["device_multi_step_per_s"] = calls * k / (time.perf_counter() - t0)
+        result["multi_loop_steps_per_s"], result["multi_loop_data_wait_fraction"] = loop(
+            lambda: dev.take(k), multi, k)
+        result["multi_loop_samples_per_s"] = result["multi_loop_steps_per_s"] * bs
+        result["multi_loop_vs_device_step"] = (result["multi_loop_steps_per_s"]
+                                               / result["device_step_per_s"])
+        save()
+        log(f"{k} steps per dispatch (compiled in {result['compile_multi_step_s']:.1f} s): "
+            f"alone {result['device_multi_step_per_s']:.1f} steps/s, loop "
+            f"{result['multi_loop_steps_per_s']:.1f} steps/s "
+            f"({result['multi_loop_samples_per_s']:.0f} samples/s), "
+            f"{100 * result['multi_loop_vs_device_step']:.0f}% of the one-step device rate")
+    loader.close()
     log(f"wrote {args.out}")
 
 
