@@ -45,7 +45,8 @@ from posa_jax.jit import nn_jit  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
-                             make_val_loss, open_data, resident_loader, shard_batch)
+                             make_val_loss, open_data, random_params, resident_loader,
+                             shard_batch)
 from posa_jax.training import make_multi_step, make_optimizer, make_train_step  # noqa: E402
 from posa_jax.data.synthetic import make_episodes  # noqa: E402
 
@@ -118,6 +119,12 @@ def bench(args, overrides: list[str]):
     model, params = build_model_and_params(cfg, tokenizer)
     result["init_params_s"] = time.perf_counter() - t0
     log(f"params initialised ({result['init_params_s']:.1f} s, compile included)")
+    if jax.default_backend() != "cpu":  # the same init compiled for the host's CPU backend
+        t0 = time.perf_counter()
+        jax.block_until_ready(random_params(model, cfg.seed, on_host=True))
+        result["init_params_on_host_s"] = time.perf_counter() - t0
+        log(f"params initialised on the host ({result['init_params_on_host_s']:.1f} s, "
+            "compile and the copy to the device included)")
     t0 = time.perf_counter()
     tx = make_optimizer(cfg.optim, params)
     state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl))

@@ -197,6 +197,7 @@ def base_config() -> ml_collections.ConfigDict:
     t.strict_resume = False        # True: stop at an unreadable checkpoint (no fallback)
     t.steps_per_dispatch = 1       # > 1: that many steps in one compiled lax.scan (fewer launches)
     t.metrics_lag = 4              # steps the host queues before it reads a step's metrics
+    t.init_on_host = False         # True: the random init compiled and run on the host's CPU
     return c
 
 

@@ -90,10 +90,25 @@ def resolve_epochs(config, windows: int, batch_size: int) -> None:
           f"{steps} steps", file=sys.stderr)
 
 
+def random_params(model, seed: int, on_host: bool = False):
+    """The policy's random params. ``on_host``: compiled for and run on the host's CPU backend,
+    then put on the default device (where that is an accelerator, its compile of the init can
+    take a minute: 55.6 s for configs/sim_grasp.py on an H100 host)."""
+    init = lambda r: policy_lib.init_params(model, r)  # noqa: E731
+    if not on_host or jax.default_backend() == "cpu":
+        return nn_jit(init)(jax.random.key(seed))
+    from posa_jax import nn_compiler_options
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        params = jax.jit(init, compiler_options=nn_compiler_options())(
+            jax.device_put(jax.random.key(seed), cpu))
+    return jax.device_put(params, jax.devices()[0])
+
+
 def build_model_and_params(config, tokenizer):
     """The policy, its random (or pretrained, see ``posa_jax.weights``) params."""
     model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
-    params = nn_jit(lambda r: policy_lib.init_params(model, r))(jax.random.key(config.seed))
+    params = random_params(model, config.seed, bool(config.train.init_on_host))
     if config.pretrained.clip or config.pretrained.dino:
         from posa_jax.pretrained import load_pretrained_into
         params = load_pretrained_into(params, config)
