@@ -6,11 +6,11 @@
 #
 #   source scripts/device_env.sh && OUT=/tmp/out RUNS="posa:1 uniform:0" bash experiments/gpu_seeds.sh
 #
-# Variables: OUT (results: gpu_seeds.tgz and timeline.log), RUNS (variant:seed words; variants
-# below), WORK (gpu_grasp.sh's workdir, default runs/gpu_grasp; its data/ is read), BUDGET
-# (seconds for the whole script, default 560), EVAL_RESERVE (seconds kept for the evaluations,
-# default 120), CONDITIONS (default basic), CONFIG_ARGS (--config.* for every step, as in
-# gpu_grasp.sh). The trainings share the card: each gets 1/n of its memory. A second call goes
+# Variables: OUT (results: gpu_seeds.tgz, timeline.log, and the runs' exported weights in
+# exports.tgz), RUNS (variant:seed words; variants below), WORK (gpu_grasp.sh's workdir,
+# default runs/gpu_grasp; its data/ is read), BUDGET (seconds for the whole script, default
+# 560), EVAL_RESERVE (seconds kept for the evaluations, default 120), CONDITIONS (default
+# basic), CONFIG_ARGS (--config.* for every step, as in gpu_grasp.sh). The trainings share the card: each gets 1/n of its memory. A second call goes
 # on where the first stopped (each training resumes from its checkpoint; an evaluation with
 # its results.json is not redone).
 set -uo pipefail
@@ -83,6 +83,11 @@ done
 wait "${pids[@]}"
 kill "$snapshots" 2>/dev/null
 stamp "trainings done"
+# the finished runs' exported weights (config, statistics, params: a few MB each) come back
+# too, so a later call can judge them in other conditions without training them again
+exports=$(for run in $RUNS; do d=${run%%:*}_s${run##*:}/export; [ -d "$W/runs/$d" ] && echo "$d"; done)
+[ -n "$exports" ] && tar -C "$W/runs" -czf "$OUT/exports.tgz.part" $exports \
+  && mv "$OUT/exports.tgz.part" "$OUT/exports.tgz"
 pack
 for cond in ${COND//,/ }; do
   [ "$(left)" -gt 30 ] || break
