@@ -20,8 +20,8 @@ flat step-major arrays (``Packed``; N steps, E episodes, C cameras)::
 from numpy's in the last bit, so the codec runs once on the host at packing). Per
 batch the host dispatches one compiled gather with one int32 scalar; the epoch's order (N
 int32) goes to the device once per epoch. ``take(n)`` gathers the next n batches stacked, for
-several train steps in one dispatch (``config.train.steps_per_dispatch``). Its position (``state_dict``) is the host loader's,
-so a checkpoint resumes under either loader.
+several train steps in one dispatch (``config.train.steps_per_dispatch``). Its position
+(``state_dict``) is the host loader's, so a checkpoint resumes under either loader.
 
 ``choose_loader`` picks between the two (``config.data.loader``), from ``estimate_bytes``.
 """
@@ -175,48 +175,52 @@ class ResidentLoader(windows.Position):
     def __len__(self) -> int:
         return self.num_windows // self.batch_size
 
+    def _host_epoch_order(self, epoch: int) -> np.ndarray:
+        """The flat step indices int32 [N] of one epoch's windows in reading order, on the host
+        (kept for the epoch being read)."""
+        if self._host_order is None or self._host_order[0] != epoch:
+            eps, ts = windows.epoch_order(self.episode_lengths, epoch, self.seed, self.shuffle,
+                                          self.block_episodes)
+            self._host_order = (epoch, (self._offsets[eps] + ts).astype(np.int32))
+        return self._host_order[1]
+
     def epoch_order(self, epoch: int):
-        """The flat step indices int32 [N] of one epoch's windows in reading order, on the
-        device (kept for the epoch being read)."""
+        """``_host_epoch_order`` on the device (kept for the epoch being read)."""
         import jax
 
         if self._order is None or self._order[0] != epoch:
-            eps, ts = windows.epoch_order(self.episode_lengths, epoch, self.seed, self.shuffle,
-                                          self.block_episodes)
-            flat = (self._offsets[eps] + ts).astype(np.int32)
-            self._order = (epoch, jax.device_put(flat))
+            self._order = (epoch, jax.device_put(self._host_epoch_order(epoch)))
         return self._order[1]
+
+    def _roll_over(self) -> bool:
+        """At an epoch's end (its remainder dropped), moves to the next epoch's start; whether
+        it did."""
+        if self._index < len(self) * self.batch_size:
+            return False
+        self._epoch, self._index = self._epoch + 1, 0
+        return True
 
     def take(self, n: int) -> dict:
         """The next ``n`` batches of the iterator, stacked [n, B, ...] by one gather (their
         flat indices, n x B int32, go to the device), the position moved past them; an epoch
         ends and the next begins inside the n as the iterator's would."""
-        end = len(self) * self.batch_size
         rows = []
         for _ in range(int(n)):
-            if self._index >= end:
-                self._epoch, self._index = self._epoch + 1, 0
-            if self._host_order is None or self._host_order[0] != self._epoch:
-                eps, ts = windows.epoch_order(self.episode_lengths, self._epoch, self.seed,
-                                              self.shuffle, self.block_episodes)
-                self._host_order = (self._epoch, (self._offsets[eps] + ts).astype(np.int32))
-            rows.append(self._host_order[1][self._index:self._index + self.batch_size])
+            self._roll_over()
+            at = self._index
+            rows.append(self._host_epoch_order(self._epoch)[at:at + self.batch_size])
             self._index += self.batch_size
-            if self._index >= end:
-                self._epoch, self._index = self._epoch + 1, 0
+            self._roll_over()
         return self._gather_stacked(self.arrays, np.stack(rows))
 
     def _batches(self) -> Iterator[dict]:
-        end = len(self) * self.batch_size
         while self.num_epochs is None or self._epoch < self.num_epochs:
-            if self._index >= end:
-                self._epoch, self._index = self._epoch + 1, 0
+            if self._roll_over():
                 continue
             order = self.epoch_order(self._epoch)
             batch = self._gather(self.arrays, order, np.int32(self._index))
             self._index += self.batch_size
-            if self._index >= end:
-                self._epoch, self._index = self._epoch + 1, 0
+            self._roll_over()
             yield batch
 
     def __iter__(self) -> Iterator[dict]:
