@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import json
 import math
 import os
@@ -359,8 +360,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                                       in_shardings=(repl, stacked_sh),
                                       out_shardings=(repl, repl))
                 state, metrics = multi_fn(state, shard_batch(batch, stacked_sh))
-                rows = _Rows(metrics)
-                pending.extend((step + i, rows.at(i)) for i in range(n))
+                pending.extend(zip(range(step, step + n), metric_rows(metrics, n)))
             if first_step_s is None:
                 jax.block_until_ready(metrics)
                 first_step_s = startup["first_step"] = process_seconds()
@@ -436,33 +436,19 @@ def next_batches(loader, it, n: int) -> dict:
     return {key: np.stack([b[key] for b in batches]) for key in batches[0]}
 
 
-class _Rows:
-    """The metrics [n] of a multi-step dispatch, fetched to the host once, read row by row."""
-
-    def __init__(self, metrics):
-        self.metrics, self.host = metrics, None
-
-    def at(self, i: int) -> "_Row":
-        return _Row(self, i)
-
-
-class _Row:
-    """Row ``i`` of a ``_Rows``: ``load()`` gives its dict of numpy scalars."""
-
-    def __init__(self, rows: _Rows, i: int):
-        self.rows, self.i = rows, i
-
-    def load(self) -> dict:
-        if self.rows.host is None:
-            self.rows.host = jax.device_get(self.rows.metrics)
-        return {key: v[self.i] for key, v in self.rows.host.items()}
+def metric_rows(metrics: dict, n: int) -> list:
+    """The metrics [n] of a multi-step dispatch as n calls, call i giving step i's dict of
+    numpy scalars; the first call fetches all n to the host, the others reuse them."""
+    fetch = functools.cache(lambda: jax.device_get(metrics))
+    return [functools.partial(lambda i: {k: v[i] for k, v in fetch().items()}, i)
+            for i in range(n)]
 
 
 def _check_and_log(pending, scalars, bar, history, config, t0, seen, gbs, last_good,
                    waits):
     step, metrics = pending
-    if isinstance(metrics, _Row):
-        metrics = metrics.load()
+    if callable(metrics):  # a row of a multi-step dispatch (metric_rows)
+        metrics = metrics()
     loss = float(metrics["loss"])
     if not math.isfinite(loss):
         where = f"step {last_good}" if last_good else "none saved yet"
