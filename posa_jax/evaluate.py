@@ -256,8 +256,6 @@ def evaluate(config, checkpoints: list[str], conditions: list[str], trials: int,
                 r.policy.blank_images = True
                 r.label += "_blank"
             r.arch_key += "blank"
-    for r in resolved:  # the policy's replanning period is compiled into its rollout
-        r.arch_key += f"replan={int(ev.replan_every)}"
     os.makedirs(output, exist_ok=True)
     results = dict(meta=dict(conditions=conditions, trials_per_object=trials,
                              replan_every=int(ev.replan_every),

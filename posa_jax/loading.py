@@ -32,8 +32,8 @@ from posa_jax.tokenizer import ByteTokenizer, make_tokenizer
 @dataclasses.dataclass
 class Loaded:
     """A policy ready to roll out. ``arch_key``: policies with the same key share one compiled
-    rollout (the model, the losses, the prefix and the dataset statistics, which the rollout
-    holds as constants)."""
+    rollout (the model, the losses, the prefix, the replanning period and the dataset
+    statistics, which the rollout holds as constants)."""
 
     label: str
     policy: Any
@@ -94,7 +94,7 @@ def build_learned(config, folder: str, env: GraspEnv, replan_every: int,
                                  prefix_schedule=prefix[1])
     arch = json.dumps(ckpt_lib.config_to_dict(config)["model"], sort_keys=True) + \
         json.dumps(config.loss.to_dict(), sort_keys=True, default=str) + f"prefix={prefix}" + \
-        f"stats={stats_digest(stats)}"
+        f"replan={int(replan_every)}" + f"stats={stats_digest(stats)}"
     label = os.path.basename(os.path.normpath(folder.replace("/export", "")))
     return Loaded(label, pol, params, tokenizer, arch)
 
