@@ -10,7 +10,7 @@
 # exports.tgz), RUNS (variant:seed words; variants below), WORK (gpu_grasp.sh's workdir,
 # default runs/gpu_grasp; its data/ is read), BUDGET (seconds for the whole script, default
 # 560), EVAL_RESERVE (seconds kept for the evaluations, default 120), CONDITIONS (default
-# basic), CONFIG_ARGS (--config.* for every step, as in gpu_grasp.sh). The trainings share the card: each gets 1/n of its memory. A second call goes
+# basic; empty: none), CONFIG_ARGS (--config.* for every step, as in gpu_grasp.sh). The trainings share the card: each gets 1/n of its memory. A second call goes
 # on where the first stopped (each training resumes from its checkpoint; an evaluation with
 # its results.json is not redone).
 set -uo pipefail
@@ -20,7 +20,7 @@ R=$W/results/gpu_seeds
 mkdir -p "$R" "$OUT"
 A=${CONFIG_ARGS:-}
 RUNS=${RUNS:-posa:1 posa:2 uniform:0 uniform:1 uniform:2}
-COND=${CONDITIONS:-basic}
+COND=${CONDITIONS-basic}   # empty: no evaluation
 declare -A VARIANT=(
   [posa]=""
   # no anchor supervision at all (focal, contrastive and keypoint losses off) and M = 1: the
@@ -44,10 +44,11 @@ for run in $RUNS; do
 done
 n=$(wc -w <<< "$RUNS")
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))")
-# max_seconds counts from a training's first step: its start-up (imports, packing the split,
-# compiles) and its last save come on top, STARTUP seconds (default 75)
-ts=${TRAIN_SECONDS:-$(( $(left) - ${EVAL_RESERVE:-120} - ${STARTUP:-75} ))}
-stamp "train $n runs side by side (at most $ts s each; memory fraction $XLA_PYTHON_CLIENT_MEM_FRACTION)"
+# max_seconds counts from a training's loop, not its process: its start-up (imports, packing
+# the split, the init's compile) and its last save come on top, STARTUP seconds (default 75).
+# It is worked out when each run starts, so a run started later gets that much less.
+train_seconds() { echo "${TRAIN_SECONDS:-$(( $(left) - ${EVAL_RESERVE:-120} - ${STARTUP:-75} ))}"; }
+stamp "train $n runs side by side (at most $(train_seconds) s each; memory fraction $XLA_PYTHON_CLIENT_MEM_FRACTION)"
 # a copy of the logs into $OUT every minute, so a call cut short still returns how far they got
 ( while sleep 60; do snapshot; done ) &
 snapshots=$!
@@ -59,7 +60,7 @@ start_run() {
   local v=${1%%:*} s=${1##*:} name=${1%%:*}_s${1##*:}
   python -m posa_jax.train --config configs/gpu_grasp.py --workdir "$W/runs/$name" $A \
     ${VARIANT[$v]} --config.seed="$s" --config.data.dir="$W/data" \
-    --config.train.max_seconds="$ts" >> "$R/train_$name.log" 2>&1 &
+    --config.train.max_seconds="$(train_seconds)" >> "$R/train_$name.log" 2>&1 &
   pids+=($!)
 }
 for run in $RUNS; do

@@ -11,7 +11,7 @@
 # demos stay, each training resumes from its checkpoint, and a finished one is evaluated.
 # Variables: OUT (results), CALL (seconds for this call, default 520), RUNS (gpu_seeds.sh's
 # variant:seed words, default "e16:0 e32:0 e64:0 lr3:0"), EVAL_RESERVE (seconds kept for the
-# evaluations, default 0: the first call only trains), CONDITIONS (default basic).
+# evaluations, default 0: the first call only trains), CONDITIONS (default basic; empty: none).
 set -uo pipefail
 : "${OUT:?set OUT}"
 T0=$(date +%s)
@@ -20,4 +20,4 @@ CALL=${CALL:-520}
 BUDGET=200 STAGES="" bash experiments/gpu_grasp.sh || exit 1
 used=$(( $(date +%s) - T0 ))
 RUNS=${RUNS:-e16:0 e32:0 e64:0 lr3:0} BUDGET=$(( CALL - used )) EVAL_RESERVE=${EVAL_RESERVE:-0} \
-  CONDITIONS=${CONDITIONS:-basic} bash experiments/gpu_seeds.sh
+  CONDITIONS=${CONDITIONS-basic} bash experiments/gpu_seeds.sh

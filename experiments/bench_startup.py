@@ -1,0 +1,129 @@
+"""Time from ``python -m posa_jax.train`` to its first step: from an empty compile cache, then warm.
+
+    python -m experiments.bench_startup --config configs/sim_grasp.py \
+        [--config.train.batch_size=256 ...] [--runs 2] [--out experiments/results/bench_startup.json]
+
+Writes a synthetic RLDS dataset of the config's shapes (as ``experiments/bench_train.py``
+does), then runs ``python -m posa_jax.train`` on it ``--runs`` times in fresh workdirs, one
+after the other, all with one compile cache that starts empty (``--cache`` names another).
+So the first run compiles everything, as on a fresh machine, and the later ones load the
+programs as a second training on the same machine would. Each run trains ``--steps`` steps
+(one checkpoint and one validation at the end). Per run the JSON keeps ``train``'s own
+``first_step_seconds`` (from the process's start, imports included), its phases
+(``startup_seconds``: data, params, state, restore, first step, each as seconds since the
+previous one) and the process's wall time. ``--config.<key>=<value>`` overrides reach every
+run (the JSON records them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+
+def summary_of(stdout: str) -> dict | None:
+    """The JSON summary that ``posa_jax.train`` prints last (None if there is none)."""
+    lines = stdout.splitlines()
+    starts = [i for i, line in enumerate(lines) if line == "{"]
+    for i in reversed(starts):
+        try:
+            return json.loads("\n".join(lines[i:]))
+        except json.JSONDecodeError:
+            continue
+    return None
+
+
+def phases(startup: dict) -> dict:
+    """``{phase: seconds since the previous phase}`` from ``{phase: seconds since start}``."""
+    out, last = {}, 0.0
+    for key, v in startup.items():
+        out[key] = v - last
+        last = v
+    return out
+
+
+def main(argv=None):
+    argv = list(argv or sys.argv)
+    config_flags.DEFINE_config_file("config", "configs/sim_grasp.py", "config file",
+                                    lock_config=True)
+    flags.DEFINE_string("out", "experiments/results/bench_startup.json", "JSON result")
+    flags.DEFINE_integer("runs", 2, "trainings in a row: the first cold, the others warm")
+    flags.DEFINE_integer("steps", 20, "training steps per run")
+    flags.DEFINE_integer("episodes", 64, "synthetic episodes")
+    flags.DEFINE_integer("length", 100, "steps per synthetic episode")
+    flags.DEFINE_string("cache", None, "compile cache folder (default: a new empty one)")
+    flags.DEFINE_integer("timeout", 600, "seconds allowed to each run")
+    overrides = [a for a in argv[1:] if a.startswith("--config.")]
+    app.run(lambda _: bench(flags.FLAGS, overrides), argv=argv)
+
+
+def bench(args, overrides: list[str]):
+    import posa_jax  # noqa: F401
+    from posa_jax.data import rlds
+    from posa_jax.data.synthetic import make_episodes
+    from posa_jax.provenance import provenance
+
+    cfg = args.config
+    config_file = config_flags.get_config_filename(args["config"])
+    tmp = tempfile.mkdtemp(prefix="bench_startup_")
+    cache = args.cache or os.path.join(tmp, "xla_cache")
+    os.makedirs(cache, exist_ok=True)
+    result = dict(config=config_file, overrides=overrides, steps=args.steps,
+                  synthetic=dict(episodes=args.episodes, length=args.length),
+                  cache_started_empty=not os.listdir(cache), provenance=provenance(),
+                  runs=[])
+
+    def save():
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+
+    data = os.path.join(tmp, "data")
+    t0 = time.perf_counter()
+    rlds.write_episodes(make_episodes(args.episodes, args.length, cfg.model.image_size),
+                        data, cfg.data.name, splits={"train": 0.9, "val": 0.1})
+    result["dataset_seconds"] = time.perf_counter() - t0
+    save()
+    n = args.steps
+    schedule = [f"--config.data.dir={data}", "--config.train.num_epochs=0",
+                f"--config.train.num_steps={n}", f"--config.optim.total_steps={n}",
+                "--config.optim.warmup_steps=1", "--config.optim.anchor_warmup_steps=1",
+                f"--config.train.checkpoint_every={n}", f"--config.train.val_every={n}",
+                "--config.train.val_batches=1"]
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache, POSA_COMPILATION_CACHE="1")
+    for i in range(args.runs):
+        cmd = [sys.executable, "-m", "posa_jax.train", "--config", config_file,
+               "--workdir", os.path.join(tmp, f"run{i}"), *schedule, *overrides]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                              timeout=args.timeout)
+        wall = time.perf_counter() - t0
+        summary = summary_of(proc.stdout)
+        run = dict(cache="empty" if i == 0 and result["cache_started_empty"] else "warm",
+                   returncode=proc.returncode, process_seconds=wall)
+        if summary is None:
+            run["stderr_tail"] = proc.stderr[-3000:]
+            result["runs"].append(run)
+            save()
+            raise SystemExit(f"[bench_startup] run {i} printed no summary (rc "
+                             f"{proc.returncode}); its stderr's end is in {args.out}")
+        run.update(first_step_seconds=summary["first_step_seconds"],
+                   phases=phases(summary["startup_seconds"]), loader=summary["loader"])
+        result["runs"].append(run)
+        save()
+        print(f"[bench_startup] run {i} ({run['cache']} cache): first step "
+              f"{run['first_step_seconds']:.1f} s after the process started ("
+              + ", ".join(f"{k} {v:.1f}" for k, v in run["phases"].items())
+              + f"); process {wall:.1f} s", flush=True)
+    print(f"[bench_startup] wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
