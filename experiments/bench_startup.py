@@ -1,7 +1,8 @@
 """Time from ``python -m posa_jax.train`` to its first step: from an empty compile cache, then warm.
 
     python -m experiments.bench_startup --config configs/sim_grasp.py \
-        [--config.train.batch_size=256 ...] [--runs 2] [--out experiments/results/bench_startup.json]
+        [--config.train.batch_size=256 ...] [--runs 2] \
+        [--out experiments/results/bench_startup.json]
 
 Writes a synthetic RLDS dataset of the config's shapes (as ``experiments/bench_train.py``
 does), then runs ``python -m posa_jax.train`` on it ``--runs`` times in fresh workdirs, one

@@ -319,7 +319,9 @@ def main(argv=None):
     flags.DEFINE_string("combos", "eval", "tasks only: instruction combos, eval (held out) / all")
     flags.mark_flags_as_required(["config", "checkpoint"])
 
-    def _main(_):
+    def _main(rest):
+        from posa_jax.cli import refuse_positional
+        refuse_positional(rest, "several checkpoints: --checkpoint A --checkpoint B")
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         compile_cache.enable()

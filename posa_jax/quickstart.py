@@ -59,7 +59,9 @@ def main(argv=None):
     config_flags.DEFINE_config_file("config", "configs/quickstart.py", "config file")
     flags.DEFINE_string("workdir", "runs/quickstart", "where everything goes")
 
-    def _main(_):
+    def _main(rest):
+        from posa_jax.cli import refuse_positional
+        refuse_positional(rest)
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         from posa_jax import compile_cache

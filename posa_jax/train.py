@@ -481,7 +481,9 @@ def main(argv=None):
     flags.DEFINE_bool("verbose", False, "print the traceback of a refused run, not one line")
     flags.mark_flags_as_required(["config", "workdir"])
 
-    def _main(_):
+    def _main(rest):
+        from posa_jax.cli import refuse_positional
+        refuse_positional(rest)
         from absl import logging
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
         compile_cache.enable()

@@ -10,6 +10,16 @@ import shutil
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+# The suite compiles far more than it runs (tiny shapes, short rollouts), so XLA's CPU backend
+# compiles at LLVM -O0 here: about half the compile time for a slower run (a tiny train
+# step's compile 22 s against 54-62 s, an MJX expert rollout's 29 s against 67 s, on the 2-core
+# machine; docs/timings.md). What is computed stays the same (no fast-math at either level);
+# the last bits of a float may not. POSA_TEST_XLA_OPT=default keeps XLA's own level (another
+# value: that level); a level already in XLA_FLAGS wins. The subprocesses inherit it.
+_OPT = os.environ.get("POSA_TEST_XLA_OPT", "0")
+if _OPT != "default" and "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_backend_optimization_level={_OPT}").strip()
 if "POSA_TEST_XLA_CACHE" not in os.environ:  # the first process (pytest-xdist: the controller)
     os.environ["POSA_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="posa_test_xla_")
     os.environ["POSA_TEST_SHARED"] = tempfile.mkdtemp(prefix="posa_test_shared_")
@@ -77,16 +87,32 @@ def env():
     return env_lib.GraspEnv(cfg)
 
 
+_COMPILE_SECONDS = [0.0]   # XLA backend compiles of this process, summed (the timeline's)
+
+
+def _count_compile(event: str, seconds: float, **_) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILE_SECONDS[0] += seconds
+
+
+if os.environ.get("POSA_TEST_TIMELINE"):
+    import jax.monitoring  # noqa: E402
+    jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """With POSA_TEST_TIMELINE=FILE, one JSON line per test (worker, test, start, end: setup,
-    call and teardown together), to see how the two CI workers share the suite."""
+    call and teardown together; compile_s: its XLA compiles in this process, not in the
+    subprocesses it starts), to see how the two CI workers share the suite and where it
+    compiles."""
     import json
     import time
-    t0 = time.time()
+    t0, c0 = time.time(), _COMPILE_SECONDS[0]
     yield
     path = os.environ.get("POSA_TEST_TIMELINE")
     if path:
         with open(path, "a") as f:
             f.write(json.dumps(dict(worker=os.environ.get("PYTEST_XDIST_WORKER", "main"),
-                                    test=item.nodeid, start=t0, end=time.time())) + "\n")
+                                    test=item.nodeid, start=t0, end=time.time(),
+                                    compile_s=round(_COMPILE_SECONDS[0] - c0, 2))) + "\n")

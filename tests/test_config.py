@@ -1,5 +1,9 @@
 """posa_jax.config: a saved config merged over today's defaults once, the generate section."""
 
+import os
+
+import pytest
+
 from posa_jax.config import base_config, eval_defaults, generate_defaults, with_defaults
 
 
@@ -23,3 +27,23 @@ def test_generate_writes_where_the_trainer_reads():
     c.data.dir, c.data.name = "runs/x/data", "demos"
     assert (c.generate.data_dir, c.generate.name) == ("runs/x/data", "demos")
     assert generate_defaults().data_dir == ""  # no data section: nothing is written
+
+
+def test_a_stray_positional_argument_is_refused():
+    """The tools take flags only: ``--checkpoint a b`` is an error naming ``b`` (it judged
+    ``a`` alone before), not a silent drop."""
+    import subprocess
+    import sys
+
+    from absl import app
+    from posa_jax.cli import refuse_positional
+    refuse_positional(["prog"])
+    with pytest.raises(app.UsageError, match="unexpected argument 'b': .*flags only"):
+        refuse_positional(["prog", "b"])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-m", "posa_jax.evaluate", "--config",
+                           "configs/tiny.py", "--checkpoint", "expert", "random"],
+                          cwd=root, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    assert "unexpected argument 'random'" in proc.stderr
+    assert "--checkpoint A --checkpoint B" in proc.stderr

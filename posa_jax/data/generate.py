@@ -135,6 +135,8 @@ def save_episodes(episodes: list[dict], data_dir: str, name: str, overwrite: boo
 
 
 def main(argv):
+    from posa_jax.cli import refuse_positional
+    refuse_positional(argv)
     del argv
     from absl import flags
     from posa_jax import compile_cache
