@@ -11,11 +11,12 @@ import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 # The suite compiles far more than it runs (tiny shapes, short rollouts), so XLA's CPU backend
-# compiles at LLVM -O0 here: about half the compile time for a slower run (a tiny train
-# step's compile 22 s against 54-62 s, an MJX expert rollout's 29 s against 67 s, on the 2-core
-# machine; docs/timings.md). What is computed stays the same (no fast-math at either level);
-# the last bits of a float may not. POSA_TEST_XLA_OPT=default keeps XLA's own level (another
-# value: that level); a level already in XLA_FLAGS wins. The subprocesses inherit it.
+# compiles at LLVM -O0 here: less than half the compile time for a slower run (the suite on the
+# 2-core machine: pytest 896 s against 1164-1241 s; docs/timings.md). What is computed stays
+# the same (no fast-math at either level), not every last bit: two programs that agree bit for
+# bit at XLA's own level may not here (tests/test_train.py's SIGKILL test runs at that level).
+# POSA_TEST_XLA_OPT=default keeps XLA's own level (another value: that level); a level already
+# in XLA_FLAGS wins. The subprocesses the tests start inherit it.
 _OPT = os.environ.get("POSA_TEST_XLA_OPT", "0")
 if _OPT != "default" and "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")

@@ -5,6 +5,7 @@ checkpoints are skipped, NaN stops cleanly, bad input is named."""
 import json
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -58,18 +59,28 @@ def test_dispatch_lengths_closed_form():
     assert {dispatch_length(s, 22, 1, 10) for s in range(22)} == {1}
 
 
+def xla_default_level() -> dict:
+    """The environment without the suite's ``--xla_backend_optimization_level`` (conftest):
+    XLA's own level, the one users run at."""
+    flags = re.sub(r"--xla_backend_optimization_level=\S+", "", os.environ.get("XLA_FLAGS", ""))
+    return dict(os.environ, XLA_FLAGS=" ".join(flags.split()))
+
+
 def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     """The reference run reads its windows with the host loader (the CPU default), one step
     per dispatch; the killed run and its resume read the split resident on the device, four
-    steps per dispatch where the checkpoints allow (``lax.scan``): the same final weights."""
-    ref = run(cli(tmp_path / "ref", data_dir))
+    steps per dispatch where the checkpoints allow (``lax.scan``): the same final weights.
+    The scan and the single step are two programs, bit-equal at XLA's default level (not at
+    the suite's -O0: weights 6e-4 apart after 40 steps), so these runs compile at that level."""
+    env = xla_default_level()
+    ref = run(cli(tmp_path / "ref", data_dir), env=env)
     assert ref.returncode == 0, ref.stderr[-3000:]
     assert "the host loader (no accelerator memory" in ref.stderr
     resident = ["--config.data.loader=device", "--config.train.steps_per_dispatch=4"]
 
     work = tmp_path / "killed"
     proc = subprocess.Popen(cli(work, data_dir, *resident), cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL, env=env)
     ckpt10 = work / "checkpoints" / "10"
     deadline = time.time() + 600
     while not ckpt10.is_dir() and proc.poll() is None and time.time() < deadline:
@@ -79,7 +90,7 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert not (work / "export").exists()
 
-    again = run(cli(work, data_dir, *resident))
+    again = run(cli(work, data_dir, *resident), env=env)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed" in again.stderr and "the device loader" in again.stderr
     assert "first step done" in again.stderr
