@@ -77,3 +77,12 @@ def load_config(name: str):
     from posa_jax.config import load_config_file
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     return load_config_file(os.path.join(root, "configs", f"{name}.py"))
+
+
+def xla_default_level() -> dict:
+    """This process's environment without the suite's ``--xla_backend_optimization_level``
+    (``tests/conftest.py``): for a subprocess that must compile at XLA's own level, the one
+    users run at (bit-equality across programs; long runs that -O0 would slow)."""
+    import re
+    flags = re.sub(r"--xla_backend_optimization_level=\S+", "", os.environ.get("XLA_FLAGS", ""))
+    return dict(os.environ, XLA_FLAGS=" ".join(flags.split()))

@@ -12,6 +12,8 @@ on request:
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -21,12 +23,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.mark.skipif(os.environ.get("POSA_SLOW_TESTS") != "1",
                     reason="about 6 min on 2 cores; POSA_SLOW_TESTS=1 runs it")
 def test_the_oracle_grasps(tmp_path):
-    from posa_jax import quickstart
-    from posa_jax.config import load_config_file
-
-    cfg = load_config_file(os.path.join(ROOT, "configs", "oracle.py"))
-    cfg.data.dir = str(tmp_path / "data")
-    out = quickstart.run(cfg, str(tmp_path / "run"))
+    """The quickstart command itself, compiled at XLA's default level: at the suite's -O0 its
+    training and rollouts ran more than twice as long."""
+    from tests.synthetic import xla_default_level
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "posa_jax.quickstart", "--config",
+                           "configs/oracle.py", "--workdir", str(run),
+                           f"--config.data.dir={tmp_path / 'data'}"],
+                          cwd=ROOT, env=xla_default_level(), capture_output=True, text=True,
+                          timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads((run / "quickstart_summary.json").read_text())
     assert out["generate"]["successes"] >= 40          # of 50 expert demos
     res = json.loads(open(os.path.join(out["eval_dir"], "results.json")).read())
     cell = res["policies"]["posa"]["basic"]

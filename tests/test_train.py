@@ -5,7 +5,6 @@ checkpoints are skipped, NaN stops cleanly, bad input is named."""
 import json
 import os
 import pathlib
-import re
 import signal
 import subprocess
 import sys
@@ -17,7 +16,7 @@ import pytest
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax.data import rlds
 from tests.synthetic import make_episodes
-from tests.synthetic import load_config
+from tests.synthetic import load_config, xla_default_level
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 40
@@ -57,13 +56,6 @@ def test_dispatch_lengths_closed_form():
         step += lengths[-1]
     assert lengths == [4, 4, 1, 1, 1, 1, 4, 4, 1, 1]
     assert {dispatch_length(s, 22, 1, 10) for s in range(22)} == {1}
-
-
-def xla_default_level() -> dict:
-    """The environment without the suite's ``--xla_backend_optimization_level`` (conftest):
-    XLA's own level, the one users run at."""
-    flags = re.sub(r"--xla_backend_optimization_level=\S+", "", os.environ.get("XLA_FLAGS", ""))
-    return dict(os.environ, XLA_FLAGS=" ".join(flags.split()))
 
 
 def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
