@@ -41,15 +41,6 @@ def summary_of(stdout: str) -> dict | None:
     return None
 
 
-def phases(startup: dict) -> dict:
-    """``{phase: seconds since the previous phase}`` from ``{phase: seconds since start}``."""
-    out, last = {}, 0.0
-    for key, v in startup.items():
-        out[key] = v - last
-        last = v
-    return out
-
-
 def main(argv=None):
     argv = list(argv or sys.argv)
     config_flags.DEFINE_config_file("config", "configs/sim_grasp.py", "config file",
@@ -67,9 +58,9 @@ def main(argv=None):
 
 def bench(args, overrides: list[str]):
     import posa_jax  # noqa: F401
-    from posa_jax.data import rlds
-    from posa_jax.data.synthetic import make_episodes
+    from posa_jax.data.synthetic import write_dataset
     from posa_jax.provenance import provenance
+    from posa_jax.train import startup_phases
 
     cfg = args.config
     config_file = config_flags.get_config_filename(args["config"])
@@ -87,10 +78,8 @@ def bench(args, overrides: list[str]):
             json.dump(result, f, indent=2)
 
     data = os.path.join(tmp, "data")
-    t0 = time.perf_counter()
-    rlds.write_episodes(make_episodes(args.episodes, args.length, cfg.model.image_size),
-                        data, cfg.data.name, splits={"train": 0.9, "val": 0.1})
-    result["dataset_seconds"] = time.perf_counter() - t0
+    result["dataset_seconds"] = write_dataset(data, cfg.data.name, args.episodes, args.length,
+                                              cfg.model.image_size)
     save()
     n = args.steps
     schedule = [f"--config.data.dir={data}", "--config.train.num_epochs=0",
@@ -116,7 +105,7 @@ def bench(args, overrides: list[str]):
             raise SystemExit(f"[bench_startup] run {i} printed no summary (rc "
                              f"{proc.returncode}); its stderr's end is in {args.out}")
         run.update(first_step_seconds=summary["first_step_seconds"],
-                   phases=phases(summary["startup_seconds"]), loader=summary["loader"])
+                   phases=startup_phases(summary["startup_seconds"]), loader=summary["loader"])
         result["runs"].append(run)
         save()
         print(f"[bench_startup] run {i} ({run['cache']} cache): first step "

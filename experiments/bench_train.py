@@ -40,7 +40,6 @@ from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 import posa_jax  # noqa: E402,F401
 from posa_jax import compile_cache  # noqa: E402
 from posa_jax.config import validate_config  # noqa: E402
-from posa_jax.data import rlds  # noqa: E402
 from posa_jax.jit import nn_jit  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
@@ -48,7 +47,7 @@ from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  #
                              make_val_loss, open_data, random_params, resident_loader,
                              shard_batch)
 from posa_jax.training import make_multi_step, make_optimizer, make_train_step  # noqa: E402
-from posa_jax.data.synthetic import make_episodes  # noqa: E402
+from posa_jax.data.synthetic import write_dataset  # noqa: E402
 
 
 def rate(fn, seconds: float, min_calls: int = 3) -> tuple[float, int]:
@@ -102,11 +101,8 @@ def bench(args, overrides: list[str]):
         print(f"[bench_train +{time.perf_counter() - start:.0f} s] {msg}")
 
     tmp = tempfile.mkdtemp(prefix="bench_train_")
-    t0 = time.perf_counter()
-    eps = make_episodes(episodes, length, cfg.model.image_size)
-    rlds.write_episodes(eps, tmp, cfg.data.name, splits={"train": 0.9, "val": 0.1})
-    del eps
-    result["dataset_seconds"] = time.perf_counter() - t0
+    result["dataset_seconds"] = write_dataset(tmp, cfg.data.name, episodes, length,
+                                              cfg.model.image_size)
     save()
     log(f"synthetic dataset written ({result['dataset_seconds']:.1f} s)")
     cfg.data.dir = tmp

@@ -91,6 +91,15 @@ def resolve_epochs(config, windows: int, batch_size: int) -> None:
           f"{steps} steps", file=sys.stderr)
 
 
+def startup_phases(startup: dict) -> dict:
+    """``{phase: seconds since the previous phase}`` from ``train``'s ``startup_seconds``
+    (``{phase: seconds since the process started}``, in order)."""
+    out, last = {}, 0.0
+    for key, v in startup.items():
+        out[key], last = v - last, v
+    return out
+
+
 def random_params(model, seed: int, on_host: bool = False):
     """The policy's random params. ``on_host``: compiled for and run on the host's CPU backend,
     then put on the default device (where that is an accelerator, its compile of the init can
@@ -364,12 +373,9 @@ def _train(config, workdir: str, progress: bool) -> dict:
             if first_step_s is None:
                 jax.block_until_ready(metrics)
                 first_step_s = startup["first_step"] = process_seconds()
-                phases, last = [], 0.0
-                for key, v in startup.items():
-                    phases.append(f"{key} {v - last:.1f}")
-                    last = v
+                phases = ", ".join(f"{k} {v:.1f}" for k, v in startup_phases(startup).items())
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
-                      f"started ({', '.join(phases)} s)", file=sys.stderr)
+                      f"started ({phases} s)", file=sys.stderr)
             seen += n
             done = step = step + n
             log_pending(lag)

@@ -116,3 +116,15 @@ def make_episodes(n: int, length: int = 40, size: int = 32, seed: int = 0) -> li
                                  "seed": e, "grid_cell": e % 25},
         })
     return episodes
+
+
+def write_dataset(folder: str, name: str, episodes: int, length: int, size: int) -> float:
+    """``make_episodes(episodes, length, size)`` written as the RLDS dataset ``name`` in
+    ``folder`` (90/10 train/val), as the benchmarks train on it; returns the seconds it took."""
+    import time
+
+    from posa_jax.data import rlds
+    t0 = time.perf_counter()
+    rlds.write_episodes(make_episodes(episodes, length, size), folder, name,
+                        splits={"train": 0.9, "val": 0.1})
+    return time.perf_counter() - t0
