@@ -12,7 +12,7 @@ import tempfile
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 # The suite compiles far more than it runs (tiny shapes, short rollouts), so XLA's CPU backend
 # compiles at LLVM -O0 here: less than half the compile time for a slower run (the suite on the
-# 2-core machine: pytest 896 s against 1164-1241 s; docs/timings.md). What is computed stays
+# 2-core machine: pytest 857-889 s against 1164-1241 s; docs/timings.md). What is computed stays
 # the same (no fast-math at either level), not every last bit: two programs that agree bit for
 # bit at XLA's own level may not here (tests/test_train.py's SIGKILL test runs at that level).
 # POSA_TEST_XLA_OPT=default keeps XLA's own level (another value: that level); a level already
