@@ -11,8 +11,10 @@ So the first run compiles everything, as on a fresh machine, and the later ones 
 programs as a second training on the same machine would. Each run trains ``--steps`` steps
 (one checkpoint and one validation at the end). Per run the JSON keeps ``train``'s own
 ``first_step_seconds`` (from the process's start, imports included), its phases
-(``startup_seconds``: data, params, state, restore, first step, each as seconds since the
-previous one) and the process's wall time. ``--config.<key>=<value>`` overrides reach every
+(``startup_seconds``: data, params, state, restore, first batch, first step, each as seconds
+since the previous one), where its compile time went (``startup_compiles``: tracing, lowering,
+XLA's compiles and the cache's loads, ``posa_jax.compile_cache.CompileClock``) and the
+process's wall time. ``--config.<key>=<value>`` overrides reach every
 run (the JSON records them).
 """
 
@@ -60,7 +62,7 @@ def bench(args, overrides: list[str]):
     import posa_jax  # noqa: F401
     from posa_jax.data.synthetic import write_dataset
     from posa_jax.provenance import provenance
-    from posa_jax.train import startup_phases
+    from posa_jax.train import compile_summary, startup_phases
 
     cfg = args.config
     config_file = config_flags.get_config_filename(args["config"])
@@ -105,13 +107,14 @@ def bench(args, overrides: list[str]):
             raise SystemExit(f"[bench_startup] run {i} printed no summary (rc "
                              f"{proc.returncode}); its stderr's end is in {args.out}")
         run.update(first_step_seconds=summary["first_step_seconds"],
-                   phases=startup_phases(summary["startup_seconds"]), loader=summary["loader"])
+                   phases=startup_phases(summary["startup_seconds"]), loader=summary["loader"],
+                   compiles=summary["startup_compiles"])
         result["runs"].append(run)
         save()
         print(f"[bench_startup] run {i} ({run['cache']} cache): first step "
               f"{run['first_step_seconds']:.1f} s after the process started ("
               + ", ".join(f"{k} {v:.1f}" for k, v in run["phases"].items())
-              + f"); process {wall:.1f} s", flush=True)
+              + f"); process {wall:.1f} s; {compile_summary(run['compiles'])}", flush=True)
     print(f"[bench_startup] wrote {args.out}")
 
 

@@ -104,6 +104,10 @@ def base_config() -> ml_collections.ConfigDict:
     m.refine_stop_gradient = False # True: the action loss does not reach the maps through F_ref
     m.refine_mask_input = False    # True (hard gates): DINOv2 also sees only the kept patches
     m.state_token = True           # False: the flow does not see the proprioceptive state
+    # every transformer's blocks as one lax.scan over their stacked parameters (same parameter
+    # layout, same numbers to rounding; the compiler sees one block per stack: a shorter
+    # compile, posa_jax.models.vit.scan_blocks)
+    m.scan_layers = False
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)
     m.clip_vision = vit_config("clip", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64,
@@ -161,6 +165,7 @@ def base_config() -> ml_collections.ConfigDict:
     o.clip_norm = 1.0
     o.anchor_warmup_steps = 20_000  # anchor-loss-only stage before joint training
     o.freeze = ""                  # comma-separated top-level modules: "dino,clip_vision,text"
+    o.flat = True                  # the optimizer on one raveled vector (posa_jax.training)
 
     c.data = ml_collections.ConfigDict()
     c.data.dir = "data_dir"        # TFDS data dir written by `python -m posa_jax.data.generate`

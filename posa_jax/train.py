@@ -21,6 +21,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 
 import jax
@@ -91,6 +92,14 @@ def resolve_epochs(config, windows: int, batch_size: int) -> None:
           f"{steps} steps", file=sys.stderr)
 
 
+def compile_summary(c: dict) -> str:
+    """One line of ``CompileClock.read()``'s totals."""
+    return (f"compiles: trace {c['trace_s']:.1f} s, lower {c['lower_s']:.1f} s, XLA "
+            f"{c['backend_compile_s'] - c['cache_load_s']:.1f} s for "
+            f"{c['backend_programs'] - c['cache_hits']} programs, {c['cache_hits']} loaded from "
+            f"the cache in {c['cache_load_s']:.1f} s")
+
+
 def startup_phases(startup: dict) -> dict:
     """``{phase: seconds since the previous phase}`` from ``train``'s ``startup_seconds``
     (``{phase: seconds since the process started}``, in order)."""
@@ -115,14 +124,58 @@ def random_params(model, seed: int, on_host: bool = False):
     return jax.device_put(params, jax.devices()[0])
 
 
-def build_model_and_params(config, tokenizer):
-    """The policy, its random (or pretrained, see ``posa_jax.weights``) params."""
-    model = policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
+def build_model(config, tokenizer):
+    return policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
+
+
+def make_params(model, config):
+    """The policy's random (or pretrained, see ``posa_jax.weights``) params."""
     params = random_params(model, config.seed, bool(config.train.init_on_host))
     if config.pretrained.clip or config.pretrained.dino:
         from posa_jax.pretrained import load_pretrained_into
         params = load_pretrained_into(params, config)
-    return model, params
+    return params
+
+
+def build_model_and_params(config, tokenizer):
+    """The policy and its params."""
+    model = build_model(config, tokenizer)
+    return model, make_params(model, config)
+
+
+def abstract_state(model, config, sharding: NamedSharding, ema: bool):
+    """(optimizer, the TrainState's shapes and dtypes placed with ``sharding``), without
+    making any parameters: what a restore and the train step's compile need."""
+    params = jax.eval_shape(lambda: policy_lib.init_params(model, jax.random.key(config.seed)))
+    tx = make_optimizer(config.optim, params)
+    shapes = jax.eval_shape(
+        lambda p: init_train_state(p, tx, jax.random.PRNGKey(config.seed), ema), params)
+    return tx, jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding,
+                                       weak_type=x.weak_type), shapes)
+
+
+class Precompile:
+    """``fn.lower(*specs).compile()`` on a background thread. XLA compiles without holding
+    the GIL, so the caller goes on meanwhile; jit's own caches then serve ``fn``'s first call
+    with arguments of those shapes and shardings. ``wait()`` joins and re-raises its error."""
+
+    def __init__(self, fn, *specs):
+        self.error = None
+
+        def run():
+            try:
+                fn.lower(*specs).compile()
+            except BaseException as err:  # noqa: BLE001 - handed to wait()
+                self.error = err
+
+        self.thread = threading.Thread(target=run, name="precompile", daemon=True)
+        self.thread.start()
+
+    def wait(self) -> None:
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
 
 
 def open_data(config, tokenizer, split: str, shuffle: bool, per_host_batch: int):
@@ -275,6 +328,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                          f"of the data mesh; use a multiple of {n_dev}")
     per_host = gbs // jax.process_count()
     startup = {"start": process_seconds()}  # phase -> seconds since the process started
+    compiles = compile_cache.CompileClock.start()  # where the start-up's compile time goes
     tokenizer = make_tokenizer(config)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
@@ -289,25 +343,26 @@ def _train(config, workdir: str, progress: bool) -> dict:
     changed = ckpt_lib.check_workdir(workdir, config, stats)  # writes nothing yet
     startup["data"] = process_seconds()
 
-    model, params = build_model_and_params(config, tokenizer)
-    startup["params"] = process_seconds()
-    tx = make_optimizer(config.optim, params)
-    state = initial_state(params, tx, config.seed, repl,
-                          ema=float(config.train.ema_decay) > 0)
-    startup["state"] = process_seconds()
+    # The train step compiles on a thread from the state's shapes while the parameters are
+    # made (a resumed run makes none: its state comes from the checkpoint), so the start-up
+    # pays for the longer of the two, not both.
+    model = build_model(config, tokenizer)
+    ema = float(config.train.ema_decay) > 0
+    tx, like_state = abstract_state(model, config, repl, ema)
     step_fn_raw = make_train_step(model, config, tx)
     step_fn = nn_jit(step_fn_raw, in_shardings=(repl, data_sh), out_shardings=(repl, repl),
                      donate_argnums=0)
     # config.train.steps_per_dispatch > 1: that many steps in one compiled lax.scan over a
-    # stacked batch [k, B, ...] (compiled at its first use)
-    multi_fn, stacked_sh = None, NamedSharding(mesh, PartitionSpec(None, "data"))
-
+    # stacked batch [k, B, ...]
+    stacked_sh = NamedSharding(mesh, PartitionSpec(None, "data"))
+    multi_fn = nn_jit(make_multi_step(step_fn_raw), donate_argnums=0,
+                      in_shardings=(repl, stacked_sh), out_shardings=(repl, repl))
     eval_fn = make_val_loss(model)
 
-    state_bytes = sum(x.nbytes for x in jax.tree.leaves(state) if hasattr(x, "nbytes"))
+    state_bytes = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(like_state))
     ckpt_lib.check_writable(workdir, (config.train.keep_checkpoints + 2) * state_bytes)
     ckpts = ckpt_lib.RunCheckpoints(workdir, keep=config.train.keep_checkpoints)
-    restored = ckpts.restore_latest(state, strict=bool(config.train.strict_resume),
+    restored = ckpts.restore_latest(like_state, strict=bool(config.train.strict_resume),
                                     log=lambda msg: print(msg, file=sys.stderr))
     start = 0
     if restored is not None:
@@ -320,8 +375,24 @@ def _train(config, workdir: str, progress: bool) -> dict:
     ckpt_lib.write_run_files(workdir, config, stats)  # only once the restore has succeeded
     startup["restore"] = process_seconds()
     total = config.train.num_steps
-    scalars = Scalars(workdir, config)
+    k = int(config.train.steps_per_dispatch)
     it = iter(loader)
+    first = None  # the first dispatch's batch, read before the parameters are made
+    if start < total:
+        n = dispatch_length(start, total, k, int(config.train.checkpoint_every))
+        batch = next(it) if n == 1 else next_batches(loader, it, n)
+        first = (n, loader.state_dict(), shard_batch(batch, data_sh if n == 1 else stacked_sh))
+        compiling = Precompile(step_fn if n == 1 else multi_fn, like_state, first[2])
+    startup["first_batch"] = process_seconds()
+    if restored is None:
+        params = make_params(model, config)
+        startup["params"] = process_seconds()
+        state = initial_state(params, tx, config.seed, repl, ema=ema)
+        startup["state"] = process_seconds()
+    if first is not None:
+        compiling.wait()
+        startup["compile"] = process_seconds()
+    scalars = Scalars(workdir, config)
     bar = None
     if progress and jax.process_index() == 0:
         from tqdm import tqdm
@@ -343,14 +414,18 @@ def _train(config, workdir: str, progress: bool) -> dict:
                            last_good, waits)
 
     first_step_s = None  # time to the first step, from the process's start
-    k = int(config.train.steps_per_dispatch)
     step = start
     try:
         while step < total:
             n = dispatch_length(step, total, k, int(config.train.checkpoint_every))
             tw = time.time()
             try:
-                batch = next(it) if n == 1 else next_batches(loader, it, n)
+                if first is not None:  # read, placed and compiled for above
+                    n, position, batch = first
+                    first = None
+                else:
+                    batch = next(it) if n == 1 else next_batches(loader, it, n)
+                    position = loader.state_dict()
             except rlds.DatasetReadError:
                 if step > (last_good or 0) and step not in ckpts.unreadable_steps:
                     ckpts.save(step, state, position, {"step": step, "time": time.time()})
@@ -359,23 +434,19 @@ def _train(config, workdir: str, progress: bool) -> dict:
                           "from there", file=sys.stderr)
                 raise
             waits["data_s"] += time.time() - tw
-            position = loader.state_dict()
             if n == 1:
                 state, metrics = step_fn(state, shard_batch(batch, data_sh))
                 pending.append((step, metrics))
             else:
-                if multi_fn is None:
-                    multi_fn = nn_jit(make_multi_step(step_fn_raw), donate_argnums=0,
-                                      in_shardings=(repl, stacked_sh),
-                                      out_shardings=(repl, repl))
                 state, metrics = multi_fn(state, shard_batch(batch, stacked_sh))
                 pending.extend(zip(range(step, step + n), metric_rows(metrics, n)))
             if first_step_s is None:
                 jax.block_until_ready(metrics)
                 first_step_s = startup["first_step"] = process_seconds()
                 phases = ", ".join(f"{k} {v:.1f}" for k, v in startup_phases(startup).items())
+                compiles = compile_cache.CompileClock.read(since=compiles)
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
-                      f"started ({phases} s)", file=sys.stderr)
+                      f"started ({phases} s); {compile_summary(compiles)}", file=sys.stderr)
             seen += n
             done = step = step + n
             log_pending(lag)
@@ -418,6 +489,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                    finished=stopped_at is None, resumed_from=start,
                    export=export, devices=n_dev, seconds=time.time() - t0,
                    first_step_seconds=first_step_s, startup_seconds=startup,
+                   startup_compiles=compiles,
                    loader=type(loader).__name__,
                    last=history[-1] if history else None)
     ckpt_lib.write_json(history_path, history)

@@ -2,6 +2,11 @@
 
 - AdamW (paper: lr 3e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6) behind global-norm
   gradient clipping, with linear warm-up then cosine decay.
+- One flat optimizer state (``config.optim.flat``, default): the clip and AdamW work on all
+  trainable parameters raveled into one vector (``optax.flatten``), so the step carries a few
+  large element-wise ops instead of a dozen per parameter leaf (several hundred leaves: most of
+  the step's program, its compile time and its small kernels). Same update, to rounding; the
+  checkpoint's ``opt_state`` then holds vectors, not trees.
 - Per-module freezing: ``config.optim.freeze = "dino,clip_vision"`` routes those top-level
   parameter subtrees to ``optax.set_to_zero`` (no update, no optimizer moments).
 - The anchor-only warm-up stage (paper: 20k of 200k steps) is a weight on the action loss
@@ -21,6 +26,7 @@ from typing import Any, Callable
 
 import flax
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import optax
 
@@ -66,6 +72,8 @@ def make_optimizer(optim, params) -> optax.GradientTransformation:
         optax.clip_by_global_norm(optim.clip_norm),
         optax.adamw(learning_rate(optim), b1=optim.b1, b2=optim.b2, eps=optim.eps,
                     weight_decay=optim.weight_decay))
+    if optim.flat:
+        adamw = optax.flatten(adamw)
     if not frozen:
         return adamw
     labels = {k: jax.tree.map(lambda _: "frozen" if k in frozen else "train", v)
@@ -82,7 +90,16 @@ def init_train_state(params, tx: optax.GradientTransformation, rng: jax.Array,
 def ema_update(ema, params, decay: float, step):
     """One EMA step with the usual warm-up: rate min(decay, (1 + step) / (10 + step))."""
     d = jnp.minimum(decay, (1.0 + step) / (10.0 + step)).astype(jnp.float32)
-    return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
+    flat_e, unravel = jax.flatten_util.ravel_pytree(ema)  # one element-wise op, not one a leaf
+    flat_p, _ = jax.flatten_util.ravel_pytree(params)
+    return unravel(d * flat_e + (1.0 - d) * flat_p)
+
+
+def grad_norm(grads) -> jax.Array:
+    """The global L2 norm, as one reduction over the raveled leaves (the flat optimizer ravels
+    them too; the compiler shares the one concatenation)."""
+    flat, _ = jax.flatten_util.ravel_pytree(grads)
+    return jnp.sqrt(jnp.sum(jnp.square(flat.astype(jnp.float32))))
 
 
 def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
@@ -104,7 +121,7 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
         (loss, metrics), grads = grad_fn(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = dict(metrics, grad_norm=optax.tree.norm(grads), lr=schedule(state.step),
+        metrics = dict(metrics, grad_norm=grad_norm(grads), lr=schedule(state.step),
                        anchor_stage=1.0 - action_weight)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         ema = None if state.ema is None else ema_update(

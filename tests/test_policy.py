@@ -472,3 +472,38 @@ def test_grasp_teacher_feeds_the_demo_grasp_in_training_only(tiny):
                     (batch["cam_K"], batch["cam_pose"]), False, jnp.zeros((8,), jnp.float32),
                     method=P.PosAPolicy.observation_tokens,
                     rngs={"dropout": jax.random.PRNGKey(0)})
+
+
+def test_scanned_layers_match_the_unrolled_ones(tiny):
+    """``model.scan_layers`` runs every transformer's blocks as one lax.scan over their stacked
+    parameters: the same parameter tree (so checkpoints and the Hugging Face mapping hold), and
+    the same loss, gradients and sampled chunks (cached and uncached memory) to rounding. Depth
+    3 in every stack, so each scans more than one block (the flow's last block stays out)."""
+    config, _, _, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    for key in ("text", "clip_vision", "dino"):
+        cfg.model[key].depth = 3
+    cfg.model.flow.depth = 4
+    cfg.model.flow.adaln = True
+    model, params = build(cfg)
+    cfg.model.scan_layers = True
+    scanned, scanned_params = build(cfg)
+    assert (jax.tree.structure(scanned_params) == jax.tree.structure(params))
+    np.testing.assert_array_equal(scanned_params["flow"]["block2"]["fc1"]["kernel"],
+                                  params["flow"]["block2"]["fc1"]["kernel"])
+    loss = lambda m: P.compute_loss(m, params, batch, jax.random.key(1))[0]  # noqa: E731
+    np.testing.assert_allclose(float(loss(scanned)), float(loss(model)), rtol=1e-5)
+    g, g_scan = (jax.grad(lambda p, m=m: P.compute_loss(m, p, batch, jax.random.key(1))[0])(
+        params) for m in (model, scanned))
+    for path in (("text", "block_1"), ("dino", "block_0"), ("flow", "block1")):
+        a, b = g, g_scan
+        for k in path:
+            a, b = a[k], b[k]
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_allclose(y, x, rtol=1e-3, atol=1e-6)
+    obs = {k: batch[k][:2] for k in P.OBS_KEYS}
+    key = jax.random.key(4)
+    ref = P.sample_actions(model, params, obs, key)
+    for cache in (True, False):
+        np.testing.assert_allclose(P.sample_actions(scanned, params, obs, key,
+                                                    cache_memory=cache), ref, atol=1e-5)

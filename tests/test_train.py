@@ -86,11 +86,17 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed" in again.stderr and "the device loader" in again.stderr
     assert "first step done" in again.stderr
-    summary = json.loads(again.stdout)   # the first step's time, phase by phase
+    # the first step's time, phase by phase: a fresh run makes its params while its step
+    # compiles; a resumed one restores the state and makes none
+    fresh = json.loads(ref.stdout)["startup_seconds"]
+    assert list(fresh) == ["start", "data", "restore", "first_batch", "params", "state",
+                           "compile", "first_step"]
+    summary = json.loads(again.stdout)
     phases = summary["startup_seconds"]
-    assert list(phases) == ["start", "data", "params", "state", "restore", "first_step"]
+    assert list(phases) == ["start", "data", "restore", "first_batch", "compile", "first_step"]
     assert list(phases.values()) == sorted(phases.values())
     assert phases["first_step"] == summary["first_step_seconds"]
+    assert summary["startup_compiles"]["backend_programs"] >= 1
     a, b = final_params(tmp_path / "ref"), final_params(work)
     leaves_a, leaves_b = [np.asarray(x) for x in jax_leaves(a)], [np.asarray(x) for x in
                                                                   jax_leaves(b)]

@@ -36,6 +36,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from posa_jax.models.vit import scan_blocks
+
 
 def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
     """Sinusoidal embedding of tau in [0, 1] (scaled by 1000 like diffusion steps): [B] -> [B, dim]."""
@@ -148,11 +150,13 @@ class FlowTransformer(nn.Module):
     causal: bool = False
     adaln: bool = False       # adaLN-Zero conditioning on tau and the global tokens
     global_tokens: int = 0    # the last this-many observation tokens (state, keypoints, oracle)
+    scan: bool = False        # all blocks but the last as one lax.scan (vit.scan_blocks)
     dtype: Any = jnp.float32
 
-    def _block(self, i: int) -> DecoderBlock:
+    def _block(self, i: int, **kw) -> DecoderBlock:
+        kw.setdefault("name", f"block{i}")
         return DecoderBlock(self.num_heads, self.mlp_ratio, self.dropout, self.causal,
-                            sow_cross=(i == self.depth - 1), dtype=self.dtype, name=f"block{i}")
+                            sow_cross=(i == self.depth - 1), dtype=self.dtype, **kw)
 
     @nn.compact
     def __call__(self, x_tau: jnp.ndarray | None, tau: jnp.ndarray | None, obs_tokens,
@@ -195,7 +199,16 @@ class FlowTransformer(nn.Module):
         x = nn.Dense(d, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype))
         pos = self.param("action_pos", nn.initializers.normal(0.02), (t, d))
         x = x + pos.astype(x.dtype)
-        for i in range(self.depth):
+        first = 0
+        # the last block sows the cross-attention weights, and dropout draws rngs: unrolled
+        if self.scan and self.depth > 2 and (deterministic or not self.dropout):
+            first = self.depth - 1
+            cached = None if memory is None else jax.tree.map(
+                lambda *a: jnp.stack(a), *memory[:first])
+            x = scan_blocks(self, self._block(0, parent=None, name=None),
+                            [f"block{i}" for i in range(first)], x, cached,
+                            lambda blk, h, c: blk(h, mem, True, cached=c, cond=cond))
+        for i in range(first, self.depth):
             x = self._block(i)(x, mem, deterministic,
                                cached=None if memory is None else memory[i], cond=cond)
         x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)

@@ -202,10 +202,11 @@ class PosAPolicy(nn.Module):
 
     def setup(self):
         m, lo = self.config.model, self.config.loss
-        self.text = TextEncoder(**m.text, dtype=self.dtype)
-        self.clip_vision = ViT(**m.clip_vision, dtype=self.dtype)
+        scan = m.scan_layers
+        self.text = TextEncoder(**m.text, scan=scan, dtype=self.dtype)
+        self.clip_vision = ViT(**m.clip_vision, scan=scan, dtype=self.dtype)
         if m.vision_backbone == "dino":
-            self.dino = ViT(**m.dino, dtype=self.dtype)
+            self.dino = ViT(**m.dino, scan=scan, dtype=self.dtype)
         self.num_queries = 2 if lo.use_end_branch else 1
         self.anchor_head = AnchorHead(m.anchor.dim, m.anchor.num_heads, self.num_queries,
                                       m.anchor.bias_init, dtype=self.dtype)
@@ -219,7 +220,7 @@ class PosAPolicy(nn.Module):
         global_tokens = (1 + int(m.state_token) + q_c * int(m.keypoints) + int(m.oracle)
                          + int(m.grasp_head))  # all but the visual ones
         self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk, dtype=self.dtype,
-                                    global_tokens=global_tokens, **m.flow)
+                                    global_tokens=global_tokens, scan=scan, **m.flow)
         if m.keypoints:
             self.keypoint_proj = nn.Dense(w, dtype=self.dtype)
             self.keypoint_embed = self.param("keypoint_embed", nn.initializers.normal(0.02),

@@ -20,6 +20,11 @@ and DINOv2. transformers 5 passes the target ``size`` directly; the original DIN
 (it would shift values by ~1e-3). The class-token row is never resized. The resize runs in
 float32 on the parameters, whatever the compute dtype.
 
+Layers: ``scan`` runs the blocks as one ``lax.scan`` over their parameters stacked along a new
+leading axis (``scan_blocks``), so the compiler sees one block instead of ``depth``. The
+parameters keep their per-block layout (``block_0`` ...), so checkpoints and the Hugging Face
+mapping are the same either way; the numbers match the unrolled loop to float rounding.
+
 Attention goes through ``jax.nn.dot_product_attention``; ``attention_impl`` (None = XLA, or
 'cudnn') picks the kernel without touching the parameters. cuDNN's fused kernel does not take
 every shape (its training path refuses the odd lengths of a ViT, 197 or 257 tokens, on the
@@ -143,6 +148,35 @@ def _warn_once(msg: str) -> None:
         warnings.warn(msg, stacklevel=3)
 
 
+def scan_blocks(parent: nn.Module, block: nn.Module, names: Sequence[str], x: jax.Array,
+                per_layer: Any = None, call=None) -> jax.Array:
+    """``x`` through the blocks ``names`` of ``parent`` in order, as one ``lax.scan``.
+
+    ``block`` is an unbound module (``parent=None``) with the blocks' attributes;
+    ``call(module, x, per_layer[i]) -> x`` applies one (default ``module(x)``). The blocks'
+    ``params`` [names[i]] are stacked along a new leading axis and scanned together with
+    ``per_layer`` (None, or a pytree whose leaves have a leading axis of len(names)). While
+    ``parent`` initialises, the blocks are called one by one instead, which creates their
+    parameters under ``names``. Only ``params`` are read: a block that sows or draws rngs does
+    not belong on this path.
+    """
+    call = call or (lambda module, h, _: module(h))
+    if parent.is_initializing():
+        for i, name in enumerate(names):
+            extra = None if per_layer is None else jax.tree.map(lambda t: t[i], per_layer)
+            x = call(block.clone(parent=parent, name=name), x, extra)
+        return x
+    params = parent.variables["params"]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *[params[n] for n in names])
+
+    def body(h, xs):
+        p, extra = xs
+        return block.apply({"params": p}, h, extra, method=call), None
+
+    x, _ = jax.lax.scan(body, x, (stacked, per_layer))
+    return x
+
+
 class Attention(nn.Module):
     """Multi-head self-attention with biased q/k/v/out projections. [B, N, D] -> [B, N, D]."""
 
@@ -237,6 +271,7 @@ class ViT(nn.Module):
     layer_scale_init: float = 1.0
     mlp_act: str = ""
     attention_impl: str | None = None
+    scan: bool = False        # the blocks as one lax.scan (scan_blocks)
     dtype: Any = jnp.float32
 
     def _check(self, images: jax.Array) -> tuple[int, int]:
@@ -275,10 +310,15 @@ class ViT(nn.Module):
         if clip:
             x = nn.LayerNorm(eps, dtype=dtype, name="pre_norm")(x)
 
-        for i in range(self.depth):
-            x = Block(self.num_heads, self.mlp_dim, act, eps,
-                      None if clip else self.layer_scale_init, False, self.attention_impl,
-                      dtype, name=f"block_{i}")(x)
+        names = [f"block_{i}" for i in range(self.depth)]
+        block = lambda **kw: Block(self.num_heads, self.mlp_dim, act, eps,  # noqa: E731
+                                   None if clip else self.layer_scale_init, False,
+                                   self.attention_impl, dtype, **kw)
+        if self.scan and self.depth > 1:
+            x = scan_blocks(self, block(parent=None), names, x)
+        else:
+            for name in names:
+                x = block(name=name)(x)
 
         final_norm = nn.LayerNorm(eps, dtype=dtype, name="final_norm")
         if clip:
