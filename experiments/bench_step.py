@@ -97,17 +97,26 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
     out["compile_s"] = time.perf_counter() - t0
     out["hlo_instructions"] = hlo_size(compiled)
     out["compiles"] = compile_cache.CompileClock.read(since=clock)  # cache_hits must be 0
+    t0 = time.perf_counter()
+    state, metrics = step(state, batch)  # no compile: the jit's caches serve it
+    losses = [float(metrics["loss"])]
+    out["first_call_s"] = time.perf_counter() - t0
+    out["compiles_at_first_call"] = compile_cache.CompileClock.read(since=clock)[
+        "backend_programs"] - out["compiles"]["backend_programs"]
     log(f"{name} at batch {cfg.train.batch_size}: init {out['init_params_s']:.1f} s, lower "
         f"{out['lower_s']:.1f} s, compile {out['compile_s']:.1f} s, "
         f"{out['hlo_instructions']} HLO instructions")
-    losses = []
-    for _ in range(args.steps):
-        state, metrics = compiled(state, batch)
+    # the calls go through the jit, whose caches now hold this program, as posa_jax.train's
+    # do (on an H100 host, calls of the AOT object itself ran at 60 ms against 26.6 ms of
+    # kernels a step: results/gpu/step_h100_78cf1bf)
+    del compiled
+    for _ in range(args.steps - 1):
+        state, metrics = step(state, batch)
         losses.append(float(metrics["loss"]))
     out["losses"] = losses
     n, t0 = 0, time.perf_counter()
     while n < 3 or time.perf_counter() - t0 < args.seconds:
-        state, metrics = compiled(state, batch)
+        state, metrics = step(state, batch)
         n += 1
     jax.block_until_ready(metrics)
     out["step_per_s"] = n / (time.perf_counter() - t0)
@@ -118,7 +127,7 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
         box = {"state": state}
 
         def call():
-            box["state"], m = compiled(box["state"], batch)
+            box["state"], m = step(box["state"], batch)
             return m
 
         out["kernels"] = k = profile_calls(call, args.profile_calls)

@@ -11,7 +11,9 @@ through the real writer, opens it with the real loader, and measures, in this or
 (c) the loader alone: batches/s out of ``WindowLoader`` (its prefetch thread as configured),
     and with the host->device copy;
 (d) the training loop as ``posa_jax.train`` runs it (next batch, copy, step, read the previous
-    step's loss), steps/s, and the share of the loop spent waiting for data;
+    step's loss), steps/s, and the share of the loop spent waiting for data; then, to place
+    its shortfall against (b), the same loop without the loss reads, and on one batch with
+    them;
 (e) the same loop on the split resident on the device (``posa_jax.data.resident``,
     ``config.data.loader="device"``): its set-up, the gather alone, the loop, and both loops
     as a share of (b);
@@ -123,7 +125,8 @@ def bench(args, overrides: list[str]):
             "compile and the copy to the device included)")
     t0 = time.perf_counter()
     tx = make_optimizer(cfg.optim, params)
-    state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl))
+    state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl,
+                                                ema=float(cfg.train.ema_decay) > 0))
     result["init_train_state_s"] = time.perf_counter() - t0
     step_fn = nn_jit(make_train_step(model, cfg, tx), in_shardings=(repl, data_sh),
                      out_shardings=(repl, repl), donate_argnums=0)
@@ -173,9 +176,10 @@ def bench(args, overrides: list[str]):
     # (d) the training loop
     lag = max(1, int(cfg.train.metrics_lag))
 
-    def loop(next_batch, fn=None, steps=1):
+    def loop(next_batch, fn=None, steps=1, read=True):
         """(steps/s, data-wait share) of posa_jax.train's loop over ``next_batch``: each
-        dispatch's loss read ``metrics_lag`` steps late; ``fn`` takes ``steps`` per call."""
+        dispatch's loss read ``metrics_lag`` steps late (``read``; else only at the end);
+        ``fn`` takes ``steps`` per call."""
         fn = fn or step_fn
         waited, pending, n, t0 = 0.0, [], 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
@@ -185,8 +189,9 @@ def bench(args, overrides: list[str]):
             box["state"], m = fn(box["state"], b)
             pending.append(m)
             n += steps
-            while len(pending) * steps > lag:
+            while read and len(pending) * steps > lag:
                 np.asarray(pending.pop(0)["loss"])  # a copy to the host, no device op
+        jax.block_until_ready(pending)
         for m in pending:
             np.asarray(m["loss"])
         elapsed = time.perf_counter() - t0
@@ -202,6 +207,15 @@ def bench(args, overrides: list[str]):
     log(f"loop: {result['loop_steps_per_s']:.1f} steps/s "
           f"({result['loop_samples_per_s']:.0f} samples/s), data wait "
           f"{100 * result['loop_data_wait_fraction']:.0f}%; bound by {result['bound_by']}")
+    # where the loop's shortfall against (b) goes: the same loop without the late loss reads,
+    # and on (b)'s one batch with them
+    result["loop_no_reads_steps_per_s"], _ = loop(lambda: shard_batch(next(it), data_sh),
+                                                  read=False)
+    result["loop_one_batch_steps_per_s"], _ = loop(lambda: batch)
+    save()
+    log(f"the loop without its loss reads: {result['loop_no_reads_steps_per_s']:.1f} steps/s; "
+        f"on one batch with them: {result['loop_one_batch_steps_per_s']:.1f} "
+        f"(the device step alone: {result['device_step_per_s']:.1f})")
 
     # (e) the same loop on the split resident on the device (config.data.loader="device")
     t0 = time.perf_counter()
