@@ -6,9 +6,9 @@
 #      then warm;
 #   B. experiments/bench_train.py at the same settings, its step from A's cache: the device
 #      step, the loops, where the loop's shortfall goes, DISPATCH steps per dispatch;
-#   C. experiments/bench_step.py (flat) at batch 256 with the autotuning on: its compile,
-#      rate and kernels against B's;
-#   D. bench_step (flat, autotuning off) at batches 512 and 1024.
+#   C. experiments/bench_step.py (flat, autotuning off) at batches 512 and 1024;
+#   D. bench_step (flat) at batch 256 with the autotuning on: its compile, rate and kernels
+#      against B's.
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh
 #
@@ -37,8 +37,8 @@ XLA_FLAGS=$NOTUNE stage A_startup_noautotune "${TA:-150}" python -m experiments.
 XLA_FLAGS=$NOTUNE JAX_COMPILATION_CACHE_DIR=$CACHE stage B_train_noautotune "${TB:-150}" \
   python -m experiments.bench_train --config "$CFG" $ARGS --dispatch="${DISPATCH:-8}" \
   --seconds 5 --out "$OUT/bench_train_noautotune.json"
-stage C_step_autotune "${TC:-170}" python -m experiments.bench_step --config "$CFG" $ARGS \
-  --variants flat --seconds 4 --profile_calls 8 --out "$OUT/bench_step_autotune.json"
-XLA_FLAGS=$NOTUNE stage D_step_large_noautotune "${TD:-90}" python -m experiments.bench_step \
+XLA_FLAGS=$NOTUNE stage C_step_large_noautotune "${TC:-90}" python -m experiments.bench_step \
   --config "$CFG" $ARGS --variants flat --batches 512,1024 --seconds 3 --profile_calls 0 \
   --out "$OUT/bench_step_large_noautotune.json"
+stage D_step_autotune "${TD:-170}" python -m experiments.bench_step --config "$CFG" $ARGS \
+  --variants flat --seconds 4 --profile_calls 8 --out "$OUT/bench_step_autotune.json"
