@@ -10,7 +10,7 @@ each batch size and variant, with a persistent compile cache that starts empty (
 variant's step is a real compile, ``compiles.cache_hits`` 0, while the parameter init they
 share compiles once): the init, the train step jitted as ``posa_jax.train`` jits it with its
 ``lower`` and ``compile`` timed apart, the optimised program's HLO instruction count, the step's rate on
-one batch already on the device, its kernels (``experiments/kernel_profile.py``: launches per
+one batch already on the device, its kernels (``posa_jax.profiling``: launches per
 step, their summed time, the busiest ops; accelerators only), and the losses of the first
 steps from the same params, which every variant must match to rounding (``loss_max_rel_diff``
 against the first variant). The batch comes from a small synthetic RLDS set of the config's
@@ -42,7 +42,7 @@ from posa_jax.train import (build_model_and_params, data_mesh, initial_state, op
                             shard_batch)
 from posa_jax.training import make_optimizer, make_train_step
 
-from experiments.kernel_profile import profile_calls
+from posa_jax.profiling import profile_calls
 
 # name -> (config.optim.flat, config.model.scan_layers)
 VARIANTS = {"per_leaf": (False, False), "flat": (True, False), "flat_scan": (True, True)}

@@ -35,6 +35,11 @@ import orbax.checkpoint as ocp
 # Config sections that define the parameter tree and the data layout: a checkpoint can only be
 # resumed or loaded by a config that agrees on them.
 ARCH_SECTIONS = ("model",)
+# model keys that leave the parameters as they are: free to change on a resume
+ARCH_FREE = ("model.scan_layers",)
+# keys outside the model that fix the checkpoint's layout -> the value a saved config without
+# the key was trained with
+LAYOUT_KEYS = {"optim.flat": False}
 
 
 def write_json(path: str, obj: Any) -> None:
@@ -85,11 +90,26 @@ def config_diffs(saved: dict, now: dict, prefix: str = "") -> list[str]:
     return diffs
 
 
+def _lookup(tree: dict, dotted: str, missing: Any) -> Any:
+    for part in dotted.split("."):
+        if not isinstance(tree, dict) or part not in tree:
+            return missing
+        tree = tree[part]
+    return tree
+
+
 def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:
-    """ValueError listing the model keys that differ between a saved config and ``config``."""
+    """ValueError listing the keys that differ between a saved config and ``config`` and that
+    a checkpoint cannot survive: the model's (but ``ARCH_FREE``) and ``LAYOUT_KEYS``."""
     now = config_to_dict(config)
     diffs = [d for section in ARCH_SECTIONS
-             for d in config_diffs(saved.get(section, {}), now.get(section, {}), f"{section}.")]
+             for d in config_diffs(saved.get(section, {}), now.get(section, {}), f"{section}.")
+             if not d.startswith(tuple(f"{k}:" for k in ARCH_FREE))]
+    for key, before in LAYOUT_KEYS.items():
+        x, y = _lookup(saved, key, before), _lookup(now, key, _MISSING)
+        if x != y:
+            diffs.append(f"{key}: checkpoint {x!r} vs config {y!r} (the optimizer state's "
+                         f"layout; resume with --config.{key}={x!r})")
     if diffs:
         raise ValueError(f"the checkpoint in {where} was made with an incompatible config:\n  "
                          + "\n  ".join(diffs) + "\nuse the config it was trained with, or a new "

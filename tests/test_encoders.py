@@ -151,3 +151,24 @@ def test_bicubic_resize_properties():
     pos = jax.random.normal(KEY, (16, 3))
     assert vit_lib.resize_pos_embedding(pos, (4, 4), (4, 4)) is pos
     assert vit_lib.resize_pos_embedding(pos, (4, 4), (6, 5)).shape == (30, 3)
+
+
+@pytest.mark.parametrize("which", ["clip", "text"])
+def test_scanned_blocks_match_the_unrolled_ones(which):
+    """``scan=True`` (one lax.scan over the stacked blocks) on the unrolled model's own
+    parameters: the same outputs and gradients to float rounding; init makes the same tree."""
+    if which == "text":
+        make = lambda scan: tiny_text(depth=3, scan=scan)  # noqa: E731
+        x = jnp.asarray(np.random.default_rng(0).integers(0, 49, (2, 12)), jnp.int32)
+        key = "tokens"
+    else:
+        make = lambda scan: tiny_vit(which, depth=3, scan=scan)  # noqa: E731
+        x, key = images(2, 32, 32), "patch_tokens"
+    params = make(False).init(KEY, x)
+    assert jax.tree.structure(make(True).init(KEY, x)) == jax.tree.structure(params)
+    outs = [jax.jit(lambda p, m=make(s): m.apply(p, x)[key])(params) for s in (False, True)]
+    np.testing.assert_allclose(outs[1], outs[0], rtol=1e-5, atol=1e-5)
+    grads = [jax.jit(jax.grad(lambda p, m=make(s): jnp.sum(m.apply(p, x)[key] ** 2)))(params)
+             for s in (False, True)]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)

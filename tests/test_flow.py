@@ -108,3 +108,36 @@ def test_observation_memory_cache_gives_the_uncached_velocity():
     np.testing.assert_allclose(inter_c["intermediates"]["block1"]["cross_attn_weights"][0],
                                inter["intermediates"]["block1"]["cross_attn_weights"][0],
                                atol=1e-6)
+
+
+@pytest.mark.parametrize("adaln", [False, True])
+def test_scanned_blocks_match_the_unrolled_ones(adaln):
+    """``scan=True``: all blocks but the last (which sows the cross-attention weights) as one
+    lax.scan, on the unrolled model's parameters: the same velocity, memory-cached velocity,
+    weights and gradients to rounding."""
+    make = lambda scan: FlowTransformer(action_dim=17, chunk=30, width=32, depth=4,  # noqa
+                                        num_heads=4, adaln=adaln, global_tokens=2 * adaln,
+                                        scan=scan)
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    tau = jnp.array([0.3, 0.9])
+    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
+    params = make(False).init(jax.random.key(0), x, tau, obs)
+    assert jax.tree.structure(make(True).init(jax.random.key(0), x, tau, obs)) == \
+        jax.tree.structure(params)
+
+    def run(scan):
+        m = make(scan)
+        v, inter = m.apply(params, x, tau, obs, mutable=["intermediates"])
+        out = [v, inter["intermediates"]["block3"]["cross_attn_weights"][0]]
+        if not adaln:  # the memory cache (adaLN reads the observation tokens instead)
+            memory = m.apply(params, None, None, obs, memory_only=True)
+            out.append(m.apply(params, x, tau, None, memory=memory))
+        g = jax.grad(lambda p: jnp.sum(m.apply(p, x, tau, obs) ** 2))(params)
+        return out, g
+
+    (ref, g_ref), (got, g_got) = jax.jit(lambda: run(False))(), jax.jit(lambda: run(True))()
+    for a, b in zip(ref, got):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_got)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)

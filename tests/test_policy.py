@@ -198,6 +198,42 @@ def test_freeze_keeps_module_fixed(tiny):
         make_optimizer(cfg.optim, params)
 
 
+def test_flat_optimizer_matches_the_per_leaf_one(tiny):
+    """``optim.flat`` (the clip and AdamW on one raveled vector, the default) gives the per-leaf
+    optimizer's updates to float rounding, with and without frozen modules; its state is a
+    few vectors, not a tree of hundreds of leaves. The flat EMA step is the per-leaf formula."""
+    import optax
+    from posa_jax.training import ema_update, grad_norm
+    config, _, params, _ = tiny
+    rng = np.random.default_rng(0)
+    grads = jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape), p.dtype), params)
+    for freeze in ("", "dino"):
+        cfg = config.copy_and_resolve_references()
+        cfg.optim.freeze, cfg.optim.warmup_steps = freeze, 0
+        out = []
+        for flat in (False, True):
+            cfg.optim.flat = flat
+            tx = make_optimizer(cfg.optim, params)
+            state = tx.init(params)
+            step = jax.jit(lambda g, s, p, tx=tx: tx.update(g, s, p))
+            new = params
+            for _ in range(3):
+                updates, state = step(grads, state, new)
+                new = optax.apply_updates(new, updates)
+            out.append((new, len(jax.tree.leaves(state))))
+        (ref, leaves_ref), (got, leaves_flat) = out
+        assert leaves_flat < 10 < leaves_ref
+        for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(grad_norm(grads), optax.tree.norm(grads), rtol=1e-5)
+    step = jnp.asarray(7)
+    d = min(0.999, 8 / 17)
+    want = jax.tree.map(lambda e, p: d * e + (1 - d) * p, grads, params)
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(ema_update(grads, params, 0.999,
+                                                                      step))):
+        np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+
+
 def test_bf16_compute_and_sampling(tiny):
     config, _, params, batch = tiny
     cfg = config.copy_and_resolve_references()
@@ -474,36 +510,21 @@ def test_grasp_teacher_feeds_the_demo_grasp_in_training_only(tiny):
                     rngs={"dropout": jax.random.PRNGKey(0)})
 
 
-def test_scanned_layers_match_the_unrolled_ones(tiny):
-    """``model.scan_layers`` runs every transformer's blocks as one lax.scan over their stacked
-    parameters: the same parameter tree (so checkpoints and the Hugging Face mapping hold), and
-    the same loss, gradients and sampled chunks (cached and uncached memory) to rounding. Depth
-    3 in every stack, so each scans more than one block (the flow's last block stays out)."""
-    config, _, _, batch = tiny
-    cfg = config.copy_and_resolve_references()
+
+def test_scanned_layers_keep_the_parameter_tree(tiny):
+    """``model.scan_layers`` reaches every transformer of the policy and leaves its parameter
+    tree as it is (checkpoints and the Hugging Face mapping hold); the numbers are checked per
+    module (tests/test_encoders.py, tests/test_flow.py)."""
+    config = tiny[0].copy_and_resolve_references()
     for key in ("text", "clip_vision", "dino"):
-        cfg.model[key].depth = 3
-    cfg.model.flow.depth = 4
-    cfg.model.flow.adaln = True
-    model, params = build(cfg)
-    cfg.model.scan_layers = True
-    scanned, scanned_params = build(cfg)
-    assert (jax.tree.structure(scanned_params) == jax.tree.structure(params))
-    np.testing.assert_array_equal(scanned_params["flow"]["block2"]["fc1"]["kernel"],
-                                  params["flow"]["block2"]["fc1"]["kernel"])
-    loss = lambda m: P.compute_loss(m, params, batch, jax.random.key(1))[0]  # noqa: E731
-    np.testing.assert_allclose(float(loss(scanned)), float(loss(model)), rtol=1e-5)
-    g, g_scan = (jax.grad(lambda p, m=m: P.compute_loss(m, p, batch, jax.random.key(1))[0])(
-        params) for m in (model, scanned))
-    for path in (("text", "block_1"), ("dino", "block_0"), ("flow", "block1")):
-        a, b = g, g_scan
-        for k in path:
-            a, b = a[k], b[k]
-        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-            np.testing.assert_allclose(y, x, rtol=1e-3, atol=1e-6)
-    obs = {k: batch[k][:2] for k in P.OBS_KEYS}
-    key = jax.random.key(4)
-    ref = P.sample_actions(model, params, obs, key)
-    for cache in (True, False):
-        np.testing.assert_allclose(P.sample_actions(scanned, params, obs, key,
-                                                    cache_memory=cache), ref, atol=1e-5)
+        config.model[key].depth = 3
+    config.model.flow.depth = 4
+    shapes = []
+    for scan in (False, True):
+        config.model.scan_layers = scan
+        tok = ByteTokenizer(config.model.text.context_length)
+        model = P.build_policy(config, tok(config.model.end_query)[0])
+        assert model.clone().config.model.scan_layers == scan
+        shapes.append(jax.eval_shape(lambda m=model: P.init_params(m, jax.random.key(0))))
+    assert jax.tree.structure(shapes[0]) == jax.tree.structure(shapes[1])
+    assert jax.tree.leaves(shapes[0]) == jax.tree.leaves(shapes[1])

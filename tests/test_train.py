@@ -174,6 +174,21 @@ def test_bad_inputs(tmp_path, data_dir):
     changed = ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     assert changed == [f"loss.flow_time_mirror: checkpoint {not cfg.loss.flow_time_mirror!r} "
                        f"vs config {cfg.loss.flow_time_mirror!r}"]
+    # the layers scanned or not: the same parameters, so the same workdir resumes
+    cfg.model.scan_layers = not cfg.model.scan_layers
+    ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
+    # a workdir from before the flat optimizer state holds the per-leaf one: refused, with
+    # the flag that resumes it
+    old = json.loads((tmp_path / "w2" / "config.json").read_text())
+    del old["optim"]["flat"]
+    (tmp_path / "w2" / "config.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"optim.flat: checkpoint False vs config True .*"
+                                         r"--config.optim.flat=False"):
+        ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
+    cfg.optim.flat = False
+    ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
+    cfg.optim.flat = True
+    (tmp_path / "w2" / "config.json").write_text(json.dumps(saved))
     # statistics of another dataset are refused before anything is written
     files = {f: (tmp_path / "w2" / f).read_text() for f in ("config.json", "norm_stats.json")}
     with pytest.raises(ValueError, match="statistics differ from .*norm_stats.json"):

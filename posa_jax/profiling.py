@@ -1,6 +1,6 @@
 """Where a compiled step's device time goes: a profiler trace of a few calls, summed by kernel.
 
-    from experiments.kernel_profile import profile_calls
+    from posa_jax.profiling import profile_calls
     summary = profile_calls(lambda: step(state, batch), calls=10)
 
 ``profile_calls`` runs ``fn`` ``calls`` times under ``jax.profiler.trace`` and reads the trace
