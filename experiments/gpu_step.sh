@@ -1,14 +1,13 @@
 #!/usr/bin/env bash
-# The start-up and the train step's levers on one GPU in one call (about 9 minutes on an H100),
-# the optimizer flat (config.optim.flat, the default):
+# The start-up and the train step's levers on one GPU in one call (about 9 minutes on an H100):
 #   A. experiments/bench_startup.py at batch 256 with XLA's GEMM autotuning off
 #      (--xla_gpu_autotune_level=0): python -m posa_jax.train to its first step, empty cache,
 #      then warm;
 #   B. experiments/bench_train.py at the same settings, its step from A's cache: the device
 #      step, the loops, where the loop's shortfall goes, DISPATCH steps per dispatch;
-#   C. experiments/bench_step.py (flat, autotuning off) at batches 512 and 1024;
-#   D. bench_step (flat) at batch 256 with the autotuning on: its compile, rate and kernels
-#      against B's.
+#   C. experiments/bench_step.py, the flat optimizer (config.optim.flat), autotuning off, at
+#      batches 256 and 512 (its step against B's per-leaf one on the same card);
+#   D. bench_step (flat) at batch 256 with the autotuning on: its compile, rate and kernels.
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh
 #
@@ -38,7 +37,7 @@ XLA_FLAGS=$NOTUNE JAX_COMPILATION_CACHE_DIR=$CACHE stage B_train_noautotune "${T
   python -m experiments.bench_train --config "$CFG" $ARGS --dispatch="${DISPATCH:-8}" \
   --seconds 5 --out "$OUT/bench_train_noautotune.json"
 XLA_FLAGS=$NOTUNE stage C_step_large_noautotune "${TC:-90}" python -m experiments.bench_step \
-  --config "$CFG" $ARGS --variants flat --batches 512,1024 --seconds 3 --profile_calls 0 \
+  --config "$CFG" $ARGS --variants flat --batches 256,512 --seconds 3 --profile_calls 0 \
   --out "$OUT/bench_step_large_noautotune.json"
 stage D_step_autotune "${TD:-170}" python -m experiments.bench_step --config "$CFG" $ARGS \
   --variants flat --seconds 4 --profile_calls 8 --out "$OUT/bench_step_autotune.json"

@@ -31,11 +31,9 @@ def cache_dir() -> str | None:
     return os.path.expanduser(os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_DIR)
 
 
-def enable(min_compile_seconds: float = 0.0) -> str | None:
+def enable(min_compile_seconds: float = 1.0) -> str | None:
     """Turns the cache on for programs that took at least ``min_compile_seconds`` to compile;
-    returns its folder (None: off). Safe to call more than once. The default keeps every
-    program: on a GPU host even a small one takes a tenth of a second or more to compile, and
-    a training's start-up has dozens of them."""
+    returns its folder (None: off). Safe to call more than once."""
     path = cache_dir()
     if path is None:
         return None

@@ -165,7 +165,10 @@ def base_config() -> ml_collections.ConfigDict:
     o.clip_norm = 1.0
     o.anchor_warmup_steps = 20_000  # anchor-loss-only stage before joint training
     o.freeze = ""                  # comma-separated top-level modules: "dino,clip_vision,text"
-    o.flat = True                  # the optimizer on one raveled vector (posa_jax.training)
+    # True: the optimizer on one raveled vector (posa_jax.training; a shorter compile). Off by
+    # default: on the CPU (jaxlib 0.9.2) the sim_grasp step with it segfaults when loaded from
+    # the compile cache (docs/timings.md)
+    o.flat = False
 
     c.data = ml_collections.ConfigDict()
     c.data.dir = "data_dir"        # TFDS data dir written by `python -m posa_jax.data.generate`

@@ -2,7 +2,7 @@
 
 - AdamW (paper: lr 3e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6) behind global-norm
   gradient clipping, with linear warm-up then cosine decay.
-- One flat optimizer state (``config.optim.flat``, default): the clip and AdamW work on all
+- One flat optimizer state (``config.optim.flat``, off by default): the clip and AdamW work on all
   trainable parameters raveled into one vector (``optax.flatten``), so the step carries a few
   large element-wise ops instead of a dozen per parameter leaf (several hundred leaves: most of
   the step's program, its compile time and its small kernels). Same update, to rounding; the

@@ -182,12 +182,12 @@ def test_bad_inputs(tmp_path, data_dir):
     old = json.loads((tmp_path / "w2" / "config.json").read_text())
     del old["optim"]["flat"]
     (tmp_path / "w2" / "config.json").write_text(json.dumps(old))
+    cfg.optim.flat = True
     with pytest.raises(ValueError, match=r"optim.flat: checkpoint False vs config True .*"
                                          r"--config.optim.flat=False"):
         ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     cfg.optim.flat = False
     ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
-    cfg.optim.flat = True
     (tmp_path / "w2" / "config.json").write_text(json.dumps(saved))
     # statistics of another dataset are refused before anything is written
     files = {f: (tmp_path / "w2" / f).read_text() for f in ("config.json", "norm_stats.json")}
