@@ -344,8 +344,9 @@ def _train(config, workdir: str, progress: bool) -> dict:
     startup["data"] = process_seconds()
 
     # The train step compiles on a thread from the state's shapes while the parameters are
-    # made (a resumed run makes none: its state comes from the checkpoint), so the start-up
-    # pays for the longer of the two, not both.
+    # made (a resumed run makes none: its state comes from the checkpoint). On the 2-core CPU
+    # the two share the cores and the overlap gains nothing (docs/timings.md); a GPU host's
+    # spare cores are what it is for.
     model = build_model(config, tokenizer)
     ema = float(config.train.ema_decay) > 0
     tx, like_state = abstract_state(model, config, repl, ema)
