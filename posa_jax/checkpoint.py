@@ -61,6 +61,15 @@ def config_to_dict(config: ml_collections.ConfigDict) -> dict:
 _MISSING = "<missing>"
 
 
+def _lookup(tree: dict, dotted: str, missing: Any) -> Any:
+    """``tree[a][b]...`` for ``dotted`` "a.b...", or ``missing`` where the path ends."""
+    for part in dotted.split("."):
+        if not isinstance(tree, dict) or part not in tree:
+            return missing
+        tree = tree[part]
+    return tree
+
+
 def config_diffs(saved: dict, now: dict, prefix: str = "") -> list[str]:
     """'key: checkpoint X vs config Y' for every leaf that differs between two config dicts. A
     key missing from the saved config (made before the key existed) that the new config
@@ -70,32 +79,17 @@ def config_diffs(saved: dict, now: dict, prefix: str = "") -> list[str]:
     defaults = config_to_dict(base_config())
     diffs = []
 
-    def default_at(path):
-        node = defaults
-        for part in path.split("."):
-            if not isinstance(node, dict) or part not in node:
-                return _MISSING
-            node = node[part]
-        return node
-
     def walk(a, b, prefix):
         for k in sorted(set(a) | set(b)):
             x, y = a.get(k, _MISSING), b.get(k, _MISSING)
             if isinstance(x, dict) and isinstance(y, dict):
                 walk(x, y, f"{prefix}{k}.")
-            elif x != y and not (x == _MISSING and y == default_at(f"{prefix}{k}")):
+            elif x != y and not (x == _MISSING and y == _lookup(defaults, f"{prefix}{k}",
+                                                                 _MISSING)):
                 diffs.append(f"{prefix}{k}: checkpoint {x!r} vs config {y!r}")
 
     walk(saved, now, prefix)
     return diffs
-
-
-def _lookup(tree: dict, dotted: str, missing: Any) -> Any:
-    for part in dotted.split("."):
-        if not isinstance(tree, dict) or part not in tree:
-            return missing
-        tree = tree[part]
-    return tree
 
 
 def check_same_architecture(saved: dict, config: ml_collections.ConfigDict, where: str) -> None:

@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import Block, scan_blocks
+from posa_jax.models.vit import Block, run_blocks
 
 
 class TextEncoder(nn.Module):
@@ -59,15 +59,10 @@ class TextEncoder(nn.Module):
                      name="token_embedding")(token_ids)
         pos = self.param("pos_embedding", init, (self.context_length, self.width), jnp.float32)
         x = x + pos[:length].astype(dtype)[None]
-        names = [f"block_{i}" for i in range(self.depth)]
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, self.mlp_act,  # noqa: E731
                                    self.layer_norm_eps, None, True, self.attention_impl, dtype,
                                    **kw)
-        if self.scan and self.depth > 1:
-            x = scan_blocks(self, block(parent=None), names, x)
-        else:
-            for name in names:
-                x = block(name=name)(x)
+        x = run_blocks(self, block, self.depth, x, self.scan)
         x = nn.LayerNorm(self.layer_norm_eps, dtype=dtype, name="final_norm")(x)
 
         first_eos = jnp.argmax(token_ids == self.eos_token_id, axis=-1)  # [B]

@@ -177,6 +177,17 @@ def scan_blocks(parent: nn.Module, block: nn.Module, names: Sequence[str], x: ja
     return x
 
 
+def run_blocks(parent: nn.Module, make_block, depth: int, x: jax.Array, scan: bool) -> jax.Array:
+    """``x`` through ``depth`` blocks named ``block_i``: ``make_block(**module_kwargs)`` builds
+    one; with ``scan`` (and more than one block) as one ``scan_blocks`` call, else unrolled."""
+    names = [f"block_{i}" for i in range(depth)]
+    if scan and depth > 1:
+        return scan_blocks(parent, make_block(parent=None), names, x)
+    for name in names:
+        x = make_block(name=name)(x)
+    return x
+
+
 class Attention(nn.Module):
     """Multi-head self-attention with biased q/k/v/out projections. [B, N, D] -> [B, N, D]."""
 
@@ -310,15 +321,10 @@ class ViT(nn.Module):
         if clip:
             x = nn.LayerNorm(eps, dtype=dtype, name="pre_norm")(x)
 
-        names = [f"block_{i}" for i in range(self.depth)]
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, act, eps,  # noqa: E731
                                    None if clip else self.layer_scale_init, False,
                                    self.attention_impl, dtype, **kw)
-        if self.scan and self.depth > 1:
-            x = scan_blocks(self, block(parent=None), names, x)
-        else:
-            for name in names:
-                x = block(name=name)(x)
+        x = run_blocks(self, block, self.depth, x, self.scan)
 
         final_norm = nn.LayerNorm(eps, dtype=dtype, name="final_norm")
         if clip:
