@@ -84,7 +84,8 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
     jax.block_until_ready(params)
     out["init_params_s"] = time.perf_counter() - t0
     tx = make_optimizer(cfg.optim, params)
-    state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl))
+    state = jax.block_until_ready(initial_state(params, tx, cfg.seed, repl,
+                                                ema=float(cfg.train.ema_decay) > 0))
     batch = shard_batch(batch, data_sh)
     step = nn_jit(make_train_step(model, cfg, tx), in_shardings=(repl, data_sh),
                   out_shardings=(repl, repl), donate_argnums=0)

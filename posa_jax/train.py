@@ -328,7 +328,8 @@ def _train(config, workdir: str, progress: bool) -> dict:
                          f"of the data mesh; use a multiple of {n_dev}")
     per_host = gbs // jax.process_count()
     startup = {"start": process_seconds()}  # phase -> seconds since the process started
-    compiles = compile_cache.CompileClock.start()  # where the start-up's compile time goes
+    clock_at_start = compile_cache.CompileClock.start()  # where the start-up's compiles go
+    compiles = None  # their totals at the first step
     tokenizer = make_tokenizer(config)
     repl = NamedSharding(mesh, PartitionSpec())
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
@@ -445,7 +446,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                 jax.block_until_ready(metrics)
                 first_step_s = startup["first_step"] = process_seconds()
                 phases = ", ".join(f"{k} {v:.1f}" for k, v in startup_phases(startup).items())
-                compiles = compile_cache.CompileClock.read(since=compiles)
+                compiles = compile_cache.CompileClock.read(since=clock_at_start)
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
                       f"started ({phases} s); {compile_summary(compiles)}", file=sys.stderr)
             seen += n

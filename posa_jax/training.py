@@ -96,8 +96,7 @@ def ema_update(ema, params, decay: float, step):
 
 
 def grad_norm(grads) -> jax.Array:
-    """The global L2 norm, as one reduction over the raveled leaves (the flat optimizer ravels
-    them too; the compiler shares the one concatenation)."""
+    """The global L2 norm, as one reduction over the raveled leaves (not one a leaf)."""
     flat, _ = jax.flatten_util.ravel_pytree(grads)
     return jnp.sqrt(jnp.sum(jnp.square(flat.astype(jnp.float32))))
 
