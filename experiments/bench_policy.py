@@ -252,12 +252,17 @@ def main():
         compiled = lowered.compile()
         name = f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
         log(f"policy call {name}: compiled")
-        med, p90 = timed(compiled, params, obs, jax.random.key(1), repeats=repeats)
+        # timed through the jit, as a caller calls it: on an H100 the AOT object's own calls
+        # ran at 60 ms against a 27 ms train step (results/gpu/step_h100_78cf1bf)
+        med, p90 = timed(call, params, obs, jax.random.key(1), repeats=repeats)
+        aot_med, _ = timed(compiled, params, obs, jax.random.key(1), repeats=repeats)
         res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
+                                        aot_object_median_ms=1e3 * aot_med,
                                         flow_steps=config.loss.flow_steps, unrolled=unroll,
                                         memory_cache=cache,
                                         program=program_stats(lowered, compiled, med))
-        log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f})")
+        log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f}); through the AOT "
+            f"object {1e3 * aot_med:.2f} ms")
 
     tx = make_optimizer(config.optim, params)
     step = jax.jit(make_train_step(model, config, tx), donate_argnums=0)
@@ -269,12 +274,13 @@ def main():
         lowered = step.lower(state, batch)
         compiled = lowered.compile()
         log(f"train step batch {b}: compiled")
-        state, _ = compiled(state, batch)
+        # the calls go through the jit, as posa_jax.train's do
+        state, _ = step(state, batch)
         jax.block_until_ready(state)
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            state, metrics = compiled(state, batch)
+            state, metrics = step(state, batch)
             jax.block_until_ready(metrics["loss"])
             ts.append(time.perf_counter() - t0)
         med = float(np.median(ts))

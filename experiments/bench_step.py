@@ -137,6 +137,11 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
                 f"of kernel time in {k['wall_ms_per_call']:.2f} ms ({100 * k['busy_fraction']:.0f}%"
                 f" busy); top: " + ", ".join(f"{t['op']} {t['ms_per_call']:.2f} ms"
                                             for t in k["top_ops"][:5]))
+            log("  by class: " + ", ".join(f"{t['class']} {t['ms_per_call']:.2f} ms "
+                                           f"({t['launches_per_call']:.0f})"
+                                           for t in k["by_class"]))
+            log("  top kernels: " + ", ".join(f"{t['kernel'][:60]} {t['ms_per_call']:.2f} ms"
+                                              for t in k["top_kernels"][:8]))
     return out
 
 

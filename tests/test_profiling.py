@@ -1,0 +1,47 @@
+"""posa_jax.profiling: the kernel totals of a profile, summed by op, by kernel and by class."""
+
+from types import SimpleNamespace as NS
+
+import jax.numpy as jnp
+
+from posa_jax.profiling import kernel_class, profile_calls, summarize
+
+
+def _event(name, ns, hlo_op=None):
+    return NS(name=name, duration_ns=ns, stats=[("hlo_op", hlo_op)] if hlo_op else [])
+
+
+def test_kernels_inside_a_command_buffer_are_summed_by_their_own_names():
+    stream = NS(name="Stream #1", events=[
+        _event("loop_add_fusion_3", 1000, "command_buffer.2"),
+        _event("loop_add_fusion_7", 3000, "command_buffer.2"),
+        _event("sm90_xmma_gemm_bf16bf16_bf16f32", 4000, "command_buffer.2"),
+        _event("input_reduce_fusion", 2000, "reduce.5"),
+    ])
+    host = NS(name="/host:CPU", lines=[NS(name="Stream #9", events=[_event("x", 10**9)])])
+    out = summarize([NS(name="/device:GPU:0", lines=[stream, NS(name="Launch", events=[])]),
+                     host], calls=2, wall_s=2e-5)
+    assert out["kernels_per_call"] == 2 and out["kernel_ms_per_call"] == 5e-3
+    assert out["top_ops"][0] == dict(op="command_buffer", ms_per_call=4e-3,
+                                     launches_per_call=1.5, share=0.8)
+    kernels = {t["kernel"]: t["ms_per_call"] for t in out["top_kernels"]}
+    assert kernels == {"loop_add_fusion": 2e-3, "sm90_xmma_gemm_bf16bf16_bf16f32": 2e-3,
+                       "input_reduce_fusion": 1e-3}
+    classes = {t["class"]: t["share"] for t in out["by_class"]}
+    assert classes == {"elementwise": 0.4, "matmul": 0.4, "reduction": 0.2}
+    assert out["busy_fraction"] == 0.5
+
+
+def test_kernel_classes():
+    assert kernel_class("cudnn_flash_fprop_sm90") == "attention"
+    assert kernel_class("cudnn-conv-bw-filter") == "convolution"
+    assert kernel_class("gemm_fusion_dot") == "matmul"
+    assert kernel_class("loop_convert_transpose_fusion") == "copy"
+    assert kernel_class("loop_multiply_fusion") == "elementwise"
+    assert kernel_class("triangular-solve") == "other"
+
+
+def test_a_host_without_an_accelerator_gives_the_wall_time_alone():
+    out = profile_calls(lambda: jnp.ones(3) * 2, calls=2)
+    assert out["calls"] == 2 and out["wall_ms_per_call"] > 0
+    assert "kernels_per_call" not in out
