@@ -47,6 +47,9 @@ def get_config():
     c.data.decode_threads = 4
 
     c.train.batch_size = 64
+    # lr, warm-ups and EMA decay are stated for batch 64: --config.train.batch_size=256 keeps
+    # them in samples (lr x4, warm-ups / 4, decay ^ 4; posa_jax.train.scale_to_batch)
+    c.optim.reference_batch = 64
     c.train.num_steps = 20_000
     c.train.compute_dtype = "bfloat16"
     c.train.log_every = 100

@@ -169,6 +169,10 @@ def base_config() -> ml_collections.ConfigDict:
     # default: on the CPU (jaxlib 0.9.2) the sim_grasp step with it segfaults when loaded from
     # the compile cache (docs/timings.md)
     o.flat = False
+    # > 0: lr, the warm-ups and the EMA decay above are stated for this batch, and a run at
+    # another train.batch_size keeps their schedule in samples (posa_jax.train.scale_to_batch)
+    o.reference_batch = 0
+    o.lr_scaling = "linear"        # how lr follows the batch: "linear" or "sqrt"
 
     c.data = ml_collections.ConfigDict()
     c.data.dir = "data_dir"        # TFDS data dir written by `python -m posa_jax.data.generate`
@@ -333,6 +337,12 @@ def validate_config(cfg: ml_collections.ConfigDict,
     if not 0.0 <= cfg.train.ema_decay < 1.0:
         raise ValueError(f"config.train.ema_decay={cfg.train.ema_decay!r} must be in [0, 1) "
                          f"(0: no EMA)")
+    if cfg.optim.get("lr_scaling", "linear") not in ("linear", "sqrt"):
+        raise ValueError(f"config.optim.lr_scaling={cfg.optim.lr_scaling!r}; valid: 'linear', "
+                         "'sqrt'")
+    if int(cfg.optim.get("reference_batch", 0)) < 0:
+        raise ValueError(f"config.optim.reference_batch={cfg.optim.reference_batch!r} must be "
+                         ">= 0 (0: lr, warm-ups and EMA decay used as given)")
     if m.vision_backbone not in BACKBONES:
         raise ValueError(f"config.model.vision_backbone={m.vision_backbone!r}; valid: {BACKBONES}")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):

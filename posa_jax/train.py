@@ -29,7 +29,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from posa_jax import checkpoint as ckpt_lib
-from posa_jax import compile_cache
+from posa_jax import compile_cache, trace_cache
 from posa_jax.config import validate_config
 from posa_jax.data import rlds
 from posa_jax.data.windows import WindowLoader
@@ -90,6 +90,33 @@ def resolve_epochs(config, windows: int, batch_size: int) -> None:
     config.optim.total_steps = steps
     print(f"[train] {epochs:g} epochs of {windows} windows at batch {batch_size}: "
           f"{steps} steps", file=sys.stderr)
+
+
+def scale_to_batch(config, batch_size: int) -> None:
+    """``config.optim.reference_batch`` > 0 and ``batch_size`` (global) another batch: keeps the
+    schedule in samples, in place. With r = batch_size / reference_batch: ``optim.lr`` times r
+    (``optim.lr_scaling`` "linear") or sqrt(r) ("sqrt"), ``optim.warmup_steps`` and
+    ``optim.anchor_warmup_steps`` divided by r (rounded, at least 1 where they were > 0), and
+    ``train.ema_decay`` raised to the power r (the same averaging span in samples). Then
+    ``reference_batch`` becomes ``batch_size``, so the saved config resolves to itself."""
+    ref = int(config.optim.get("reference_batch", 0))
+    if ref <= 0 or ref == batch_size:
+        return
+    r = batch_size / ref
+    o, t = config.optim, config.train
+    before = (o.lr, o.warmup_steps, o.anchor_warmup_steps, t.ema_decay)
+    o.lr = float(o.lr) * (r if o.get("lr_scaling", "linear") == "linear" else math.sqrt(r))
+    for key in ("warmup_steps", "anchor_warmup_steps"):
+        if int(o[key]) > 0:
+            o[key] = max(1, int(round(int(o[key]) / r)))
+    if float(t.ema_decay) > 0:
+        t.ema_decay = float(t.ema_decay) ** r
+    o.reference_batch = batch_size
+    print(f"[train] batch {batch_size} against the config's reference batch {ref} "
+          f"({o.get('lr_scaling', 'linear')} lr): lr {before[0]:g} -> {o.lr:g}, warm-up "
+          f"{before[1]} -> {o.warmup_steps} steps, anchor warm-up {before[2]} -> "
+          f"{o.anchor_warmup_steps} steps, EMA decay {before[3]:g} -> {t.ema_decay:.6g}",
+          file=sys.stderr)
 
 
 def compile_summary(c: dict) -> str:
@@ -335,6 +362,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
     data_sh = NamedSharding(mesh, PartitionSpec("data"))
     train_ds, loader = open_train_data(config, tokenizer, per_host, data_sh, repl)
     stats = train_ds.stats
+    scale_to_batch(config, gbs)
     resolve_epochs(config, loader.num_windows, gbs)
     val_loader = None
     try:
@@ -352,13 +380,19 @@ def _train(config, workdir: str, progress: bool) -> dict:
     ema = float(config.train.ema_decay) > 0
     tx, like_state = abstract_state(model, config, repl, ema)
     step_fn_raw = make_train_step(model, config, tx)
-    step_fn = nn_jit(step_fn_raw, in_shardings=(repl, data_sh), out_shardings=(repl, repl),
-                     donate_argnums=0)
+    # traced once per machine and code version (posa_jax.trace_cache): a warm start skips
+    # the trace of the model and its lowering
+    closes_over = repr(tokenizer(config.model.end_query)[0])
+    step_fn = trace_cache.cached_jit(step_fn_raw, "train_step", config, closes_over, jit=nn_jit,
+                                     in_shardings=(repl, data_sh),
+                                     out_shardings=(repl, repl), donate_argnums=0)
     # config.train.steps_per_dispatch > 1: that many steps in one compiled lax.scan over a
     # stacked batch [k, B, ...]
     stacked_sh = NamedSharding(mesh, PartitionSpec(None, "data"))
-    multi_fn = nn_jit(make_multi_step(step_fn_raw), donate_argnums=0,
-                      in_shardings=(repl, stacked_sh), out_shardings=(repl, repl))
+    multi_fn = trace_cache.cached_jit(make_multi_step(step_fn_raw), "multi_step", config,
+                                      closes_over, jit=nn_jit, donate_argnums=0,
+                                      in_shardings=(repl, stacked_sh),
+                                      out_shardings=(repl, repl))
     eval_fn = make_val_loss(model)
 
     state_bytes = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(like_state))
@@ -447,8 +481,11 @@ def _train(config, workdir: str, progress: bool) -> dict:
                 first_step_s = startup["first_step"] = process_seconds()
                 phases = ", ".join(f"{k} {v:.1f}" for k, v in startup_phases(startup).items())
                 compiles = compile_cache.CompileClock.read(since=clock_at_start)
+                traced = ", ".join(f"{f.program.name} {f.program.source}"
+                                   for f in (step_fn, multi_fn) if f.program is not None)
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
-                      f"started ({phases} s); {compile_summary(compiles)}", file=sys.stderr)
+                      f"started ({phases} s); {compile_summary(compiles)}; traces: {traced}",
+                      file=sys.stderr)
             seen += n
             done = step = step + n
             log_pending(lag)
@@ -492,6 +529,8 @@ def _train(config, workdir: str, progress: bool) -> dict:
                    export=export, devices=n_dev, seconds=time.time() - t0,
                    first_step_seconds=first_step_s, startup_seconds=startup,
                    startup_compiles=compiles,
+                   traces={f.program.name: f.program.source for f in (step_fn, multi_fn)
+                           if f.program is not None},
                    loader=type(loader).__name__,
                    last=history[-1] if history else None)
     ckpt_lib.write_json(history_path, history)

@@ -11,7 +11,7 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .carry/wheels \
   ml-collections==1.1.0 mujoco==3.17.0 mujoco-mjx==3.17.0 trimesh==5.2.5 glfw pyopengl \
   tensorflow-datasets==4.9.10 array-record==0.10.0 dm-tree immutabledict \
-  simple-parsing tensorflow-metadata toml termcolor docstring-parser tensorboardX
+  simple-parsing tensorflow-metadata toml termcolor docstring-parser tensorboardX flatbuffers
 # promise ships only a source archive: build its (pure-python) wheel here
 python3 -m pip wheel -q --no-deps -w .carry/wheels promise==2.3
 du -sh .carry/wheels

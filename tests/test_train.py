@@ -58,6 +58,35 @@ def test_dispatch_lengths_closed_form():
     assert {dispatch_length(s, 22, 1, 10) for s in range(22)} == {1}
 
 
+def test_a_larger_batch_keeps_the_schedule_in_samples():
+    """lr x4 (linear) or x2 (sqrt), warm-ups / 4, EMA decay ^ 4 at batch 256 against a
+    reference of 64; the result resolves to itself; no reference: nothing changes."""
+    import math
+
+    from posa_jax.config import base_config, validate_config
+    from posa_jax.train import scale_to_batch
+    cfg = base_config()
+    cfg.optim.update(lr=1e-3, warmup_steps=100, anchor_warmup_steps=0, reference_batch=64)
+    cfg.train.ema_decay = 0.999
+    scale_to_batch(cfg, 256)
+    assert math.isclose(cfg.optim.lr, 4e-3) and cfg.optim.warmup_steps == 25
+    assert cfg.optim.anchor_warmup_steps == 0 and math.isclose(cfg.train.ema_decay, 0.999 ** 4)
+    assert cfg.optim.reference_batch == 256
+    again = cfg.copy_and_resolve_references()
+    scale_to_batch(again, 256)
+    assert again.to_dict() == cfg.to_dict()
+    cfg = base_config()
+    cfg.optim.update(lr=1e-3, warmup_steps=3, reference_batch=64, lr_scaling="sqrt")
+    scale_to_batch(cfg, 256)
+    assert math.isclose(cfg.optim.lr, 2e-3) and cfg.optim.warmup_steps == 1
+    untouched = base_config()
+    scale_to_batch(untouched, 256)
+    assert untouched.to_dict() == base_config().to_dict()
+    untouched.optim.lr_scaling = "cube"
+    with pytest.raises(ValueError, match="lr_scaling='cube'; valid: 'linear', 'sqrt'"):
+        validate_config(untouched)
+
+
 def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     """The reference run reads its windows with the host loader (the CPU default), one step
     per dispatch; the killed run and its resume read the split resident on the device, four
