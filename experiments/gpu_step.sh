@@ -4,7 +4,7 @@
 # GEMM autotuning on: off, it made the step 5x slower on an H100,
 # experiments/results/gpu/step_h100_7c931c9/):
 #   A. experiments/bench_startup.py at batch 256, 3 runs: python -m posa_jax.train to its first
-#      step with an empty cache, then twice warm (the second run loads the train step's trace,
+#      step with an empty cache, then twice warm (both load the train step's trace,
 #      posa_jax.trace_cache);
 #   D. experiments/bench_step.py, the flat optimizer (config.optim.flat), batch 512: compile,
 #      rate, kernels by class;
