@@ -25,7 +25,6 @@ import os
 import pickle
 import sys
 import tempfile
-import time
 
 import jax
 
@@ -139,12 +138,11 @@ class CachedJit:
 
     def __init__(self, fn, name: str, config, args_like, extra: str = "", jit=jax.jit,
                  **jit_kwargs):
-        self.name, self.source, self.seconds, self._jit_fn = name, "plain", 0.0, jit
+        self.name, self.source, self._jit_fn = name, "plain", jit
         self._trees = [jax.tree.structure(a) for a in args_like]
         folder = trace_dir()
         self._jit = None
         if folder is not None:
-            t0 = time.perf_counter()
             try:
                 self._jit, self._out_tree, self.source = self._build(fn, name, config, args_like,
                                                                      jit_kwargs, folder, extra)
@@ -152,7 +150,6 @@ class CachedJit:
                 print(f"[trace_cache] {name}: not cached ({type(err).__name__}: {err}); "
                       "traced as usual", file=sys.stderr)
                 self._jit = None
-            self.seconds = time.perf_counter() - t0
         if self._jit is None:
             self._plain = jit(fn, **jit_kwargs)
 
@@ -246,3 +243,8 @@ class cached_jit:  # noqa: N801 - used as jax.jit is
 
     def lower(self, *args):
         return self._get(args).lower(*args)
+
+
+def sources(*fns: cached_jit) -> dict[str, str]:
+    """``{program name: "traced" | "loaded" | "plain"}`` of the ``cached_jit``s built so far."""
+    return {f.program.name: f.program.source for f in fns if f.program is not None}

@@ -382,7 +382,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
     step_fn_raw = make_train_step(model, config, tx)
     # traced once per machine and code version (posa_jax.trace_cache): a warm start skips
     # the trace of the model and its lowering
-    closes_over = repr(tokenizer(config.model.end_query)[0])
+    closes_over = repr(model.end_query_tokens)
     step_fn = trace_cache.cached_jit(step_fn_raw, "train_step", config, closes_over, jit=nn_jit,
                                      in_shardings=(repl, data_sh),
                                      out_shardings=(repl, repl), donate_argnums=0)
@@ -481,8 +481,8 @@ def _train(config, workdir: str, progress: bool) -> dict:
                 first_step_s = startup["first_step"] = process_seconds()
                 phases = ", ".join(f"{k} {v:.1f}" for k, v in startup_phases(startup).items())
                 compiles = compile_cache.CompileClock.read(since=clock_at_start)
-                traced = ", ".join(f"{f.program.name} {f.program.source}"
-                                   for f in (step_fn, multi_fn) if f.program is not None)
+                traced = ", ".join(f"{k} {v}" for k, v in
+                                   trace_cache.sources(step_fn, multi_fn).items())
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
                       f"started ({phases} s); {compile_summary(compiles)}; traces: {traced}",
                       file=sys.stderr)
@@ -529,8 +529,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                    export=export, devices=n_dev, seconds=time.time() - t0,
                    first_step_seconds=first_step_s, startup_seconds=startup,
                    startup_compiles=compiles,
-                   traces={f.program.name: f.program.source for f in (step_fn, multi_fn)
-                           if f.program is not None},
+                   traces=trace_cache.sources(step_fn, multi_fn),
                    loader=type(loader).__name__,
                    last=history[-1] if history else None)
     ckpt_lib.write_json(history_path, history)
