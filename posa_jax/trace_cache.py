@@ -146,7 +146,7 @@ class CachedJit:
             try:
                 self._jit, self._out_tree, self.source = self._build(fn, name, config, args_like,
                                                                      jit_kwargs, folder, extra)
-            except (ImportError, OSError, ValueError, TypeError, pickle.PickleError) as err:
+            except Exception as err:  # noqa: BLE001 - any export failure: the plain jit
                 print(f"[trace_cache] {name}: not cached ({type(err).__name__}: {err}); "
                       "traced as usual", file=sys.stderr)
                 self._jit = None
