@@ -72,7 +72,7 @@ def common_val(workdir: str, data: str, batch: int, windows: int) -> dict:
     from posa_jax import checkpoint as ckpt_lib
     from posa_jax.loading import load_checkpoint
     from posa_jax.tokenizer import make_tokenizer
-    from posa_jax.train import build_model, data_mesh, evaluate_loss, make_val_loss, open_data
+    from posa_jax.train import VAL_METRICS, build_model, data_mesh, evaluate_loss, open_data
     config, folder = load_checkpoint(workdir)
     config.data.dir = data
     tokenizer = make_tokenizer(config)
@@ -80,9 +80,33 @@ def common_val(workdir: str, data: str, batch: int, windows: int) -> dict:
     _, params, _ = ckpt_lib.load_export(folder)
     _, loader = open_data(config, tokenizer, "val", False, batch)
     sharding = NamedSharding(data_mesh(), PartitionSpec("data"))
-    loss, metrics = evaluate_loss(make_val_loss(model), types.SimpleNamespace(eval_params=params),
-                                  loader, sharding, windows // batch)
-    return dict(val_loss=loss, batch=batch, **{f"val_{k}": v for k, v in metrics.items()})
+    loss, metrics = evaluate_loss(_val_with_parts(model),
+                                  types.SimpleNamespace(eval_params=params), loader, sharding,
+                                  windows // batch)
+    return dict(val_loss=loss, batch=batch,
+                **{f"val_{k}": metrics[k] for k in VAL_METRICS if k in metrics},
+                parts={k: metrics[k] for k in LOSS_PARTS if k in metrics})
+
+
+# the parts of the total loss (posa_jax.models.policy.compute_loss): action + lam * (alpha *
+# focal + (1 - alpha) * contrastive + keypoint_weight * keypoint) + grasp_weight * grasp
+LOSS_PARTS = ("action", "focal", "contrastive", "keypoint", "grasp", "anchor")
+
+
+def _val_with_parts(model):
+    """train.make_val_loss's (params, batch, i) -> (loss, metrics), the same rng key i, with
+    the loss's parts (``LOSS_PARTS``) among the metrics."""
+    import jax
+
+    from posa_jax.jit import nn_jit
+    from posa_jax.models import policy as policy_lib
+    from posa_jax.train import VAL_METRICS
+
+    def parts(params, batch, i):
+        loss, metrics = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
+        return loss, {k: metrics[k] for k in VAL_METRICS + LOSS_PARTS if k in metrics}
+
+    return nn_jit(parts, static_argnums=2)
 
 
 def main():
@@ -121,6 +145,8 @@ def main():
         for key in ref["val_common"]:
             if key.startswith("val_"):
                 run[f"{key}_vs_reference"] = run["val_common"][key] / ref["val_common"][key]
+        run["parts_vs_reference"] = {k: v / ref["val_common"]["parts"][k]
+                                     for k, v in run["val_common"]["parts"].items()}
         print(f"[batch_parity] batch {b}: {run['steps']} steps in {run['seconds']:.0f} s, "
               f"val loss in batches of {run['val_common']['batch']} "
               f"{run['val_common']['val_loss']:.4f} (x{run['val_loss_vs_reference']:.3f} of "

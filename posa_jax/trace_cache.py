@@ -137,25 +137,36 @@ class CachedJit:
     the plain jit). ``lower`` takes the same arguments."""
 
     def __init__(self, fn, name: str, config, args_like, extra: str = "", jit=jax.jit,
-                 **jit_kwargs):
+                 platforms: tuple[str, ...] | None = None, **jit_kwargs):
         self.name, self.source, self._jit_fn = name, "plain", jit
+        self._fn, self._jit_kwargs, self._args_like = fn, jit_kwargs, args_like
         self._trees = [jax.tree.structure(a) for a in args_like]
         folder = trace_dir()
-        self._jit = None
+        self._jit, self._exported, self._plain = None, None, None
         if folder is not None:
             try:
-                self._jit, self._out_tree, self.source = self._build(fn, name, config, args_like,
-                                                                     jit_kwargs, folder, extra)
+                self._jit, self._out_tree, self.source = self._build(
+                    fn, name, config, args_like, jit_kwargs, folder, extra, platforms)
             except Exception as err:  # noqa: BLE001 - any export failure: the plain jit
-                print(f"[trace_cache] {name}: not cached ({type(err).__name__}: {err}); "
-                      "traced as usual", file=sys.stderr)
-                self._jit = None
+                self._fall_back(err)
         if self._jit is None:
-            self._plain = jit(fn, **jit_kwargs)
+            self._fall_back(None)
+        self._checked = self._jit is None
 
-    def _build(self, fn, name, config, args_like, jit_kwargs, folder, extra):
+    def _fall_back(self, err) -> None:
+        """The plain jit from now on; ``err``: why the kept trace does not serve."""
+        if err is not None:
+            print(f"[trace_cache] {self.name}: not cached ({type(err).__name__}: {err}); "
+                  "traced as usual", file=sys.stderr)
+            self.source = "plain"
+        self._jit, self._exported = None, None
+        if self._plain is None:
+            self._plain = self._jit_fn(self._fn, **self._jit_kwargs)
+
+    def _build(self, fn, name, config, args_like, jit_kwargs, folder, extra, platforms):
         from jax import export
-        key = program_key(name, config, args_like, jit_kwargs, extra)
+        jit_key = dict(jit_kwargs, platforms=platforms) if platforms else jit_kwargs
+        key = program_key(name, config, args_like, jit_key, extra)
         path = os.path.join(folder, f"{name}-{key}.bin")
         loaded = None
         if os.path.exists(path):
@@ -183,7 +194,8 @@ class CachedJit:
             flat_jit = self._jit_fn(flat_fn, **{k: v for k, v in jit_kwargs.items()
                                           if k not in ("donate_argnums", "out_shardings")})
             checks = [export.DisabledSafetyCheck.custom_call(t) for t in _LOCAL_CUSTOM_CALLS]
-            exported = export.export(flat_jit, disabled_checks=checks)(*flat_like)
+            exported = export.export(flat_jit, platforms=platforms,
+                                     disabled_checks=checks)(*flat_like)
             out_tree = box["out_tree"]
             blob = dict(exported=exported.serialize(), out_tree=out_tree)
             os.makedirs(folder, exist_ok=True)
@@ -196,7 +208,20 @@ class CachedJit:
         if outer_kwargs.get("out_shardings") is not None:
             outer_kwargs["out_shardings"] = _flat_prefix(outer_kwargs["out_shardings"], out_tree)
         outer = self._jit_fn(lambda *arg_leaves: exported.call(*arg_leaves), **outer_kwargs)
+        self._exported = exported
         return outer, out_tree, source
+
+    def _check(self, flat) -> None:
+        """Lowers the kept program once before its first use: where that fails (the trace
+        was kept for another platform, ...), the plain jit serves instead. Nothing has run
+        yet then, so no donated buffer is lost."""
+        if self._checked:
+            return
+        self._checked = True
+        try:
+            self._jit.lower(*flat)
+        except Exception as err:  # noqa: BLE001 - the plain jit serves
+            self._fall_back(err)
 
     def _flat(self, args):
         if len(args) != len(self._trees):
@@ -212,14 +237,29 @@ class CachedJit:
         return out
 
     def __call__(self, *args):
+        flat = self._flat(args) if self._jit is not None else None
+        if flat is not None:
+            self._check(flat)
         if self._jit is None:
             return self._plain(*args)
-        return jax.tree.unflatten(self._out_tree, self._jit(*self._flat(args)))
+        return jax.tree.unflatten(self._out_tree, self._jit(*flat))
 
     def lower(self, *args):
+        flat = self._flat(args) if self._jit is not None else None
+        if flat is not None:
+            self._check(flat)
         if self._jit is None:
             return self._plain.lower(*args)
-        return self._jit.lower(*self._flat(args))
+        return self._jit.lower(*flat)
+
+    def eval_shape(self):
+        """The output's ``ShapeDtypeStruct``s for the arguments it was built for: read off
+        the kept program where there is one (no trace), else ``jax.eval_shape``."""
+        if self._exported is None:
+            return jax.eval_shape(self._fn, *self._args_like)
+        avals = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type)
+                 for a in self._exported.out_avals]
+        return jax.tree.unflatten(self._out_tree, avals)
 
 
 class cached_jit:  # noqa: N801 - used as jax.jit is
@@ -227,15 +267,17 @@ class cached_jit:  # noqa: N801 - used as jax.jit is
     ``cached_jit(fn, name, config, jit=nn_jit, in_shardings=..., donate_argnums=0)(*args)``.
     Every later call must pass arguments of the same tree, shapes and shardings."""
 
-    def __init__(self, fn, name: str, config, extra: str = "", jit=jax.jit, **jit_kwargs):
-        self._args = (fn, name, config, extra, jit, jit_kwargs)
+    def __init__(self, fn, name: str, config, extra: str = "", jit=jax.jit,
+                 platforms: tuple[str, ...] | None = None, **jit_kwargs):
+        self._args = (fn, name, config, extra, jit, platforms, jit_kwargs)
         self.program: CachedJit | None = None
 
     def _get(self, args) -> CachedJit:
         if self.program is None:
-            fn, name, config, extra, jit, kw = self._args
+            fn, name, config, extra, jit, platforms, kw = self._args
             like = jax.tree.map(_abstract, args)
-            self.program = CachedJit(fn, name, config, like, extra=extra, jit=jit, **kw)
+            self.program = CachedJit(fn, name, config, like, extra=extra, jit=jit,
+                                     platforms=platforms, **kw)
         return self.program
 
     def __call__(self, *args):
@@ -243,6 +285,11 @@ class cached_jit:  # noqa: N801 - used as jax.jit is
 
     def lower(self, *args):
         return self._get(args).lower(*args)
+
+    def eval_shape(self, *args):
+        """The output's shapes and dtypes for ``args`` (which fix the program, as a first
+        call's do): no trace where the program was kept."""
+        return self._get(args).eval_shape()
 
 
 def sources(*fns: cached_jit) -> dict[str, str]:

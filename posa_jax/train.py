@@ -74,9 +74,10 @@ def shard_batch(batch: dict, sharding: NamedSharding) -> dict:
 def initial_state(params, tx, seed: int, sharding: NamedSharding, ema: bool = False):
     """The step-0 TrainState, placed with ``sharding``. One compiled program: built eagerly,
     each of the optimizer state's hundreds of leaves costs a dispatch and, on a GPU, a small
-    compile of its own."""
+    compile of its own. ``params`` may sit on one device (an init on the host, or a kept
+    init program's output): they are placed with ``sharding`` first."""
     return nn_jit(lambda p: init_train_state(p, tx, jax.random.PRNGKey(seed), ema),
-                  out_shardings=sharding)(params)
+                  out_shardings=sharding)(jax.device_put(params, sharding))
 
 
 def resolve_epochs(config, windows: int, batch_size: int) -> None:
@@ -136,28 +137,55 @@ def startup_phases(startup: dict) -> dict:
     return out
 
 
-def random_params(model, seed: int, on_host: bool = False):
+def random_params(model, seed: int, on_host: bool = False, config=None, init=None):
     """The policy's random params. ``on_host``: compiled for and run on the host's CPU backend,
     then put on the default device (where that is an accelerator, its compile of the init can
-    take a minute: 55.6 s for configs/sim_grasp.py on an H100 host)."""
-    init = lambda r: policy_lib.init_params(model, r)  # noqa: E731
-    if not on_host or jax.default_backend() == "cpu":
-        return nn_jit(init)(jax.random.key(seed))
-    from posa_jax import nn_compiler_options
-    cpu = jax.devices("cpu")[0]
-    with jax.default_device(cpu):
-        params = jax.jit(init, compiler_options=nn_compiler_options())(
-            jax.device_put(jax.random.key(seed), cpu))
+    take a minute: 55.6 s for configs/sim_grasp.py on an H100 host). ``config``: the init's
+    trace is kept (``posa_jax.trace_cache``, program "init_params"), so a warm start does not
+    trace the model's init. ``init``: ``params_init``'s pair, where the caller has it."""
+    init, key = init or params_init(model, seed, on_host, config)
+    if not host_init(on_host):
+        return init(key)
+    with jax.default_device(key.sharding.device_set.pop()):
+        params = init(key)
     return jax.device_put(params, jax.devices()[0])
+
+
+def host_init(on_host: bool) -> bool:
+    """Whether the init runs on the host's CPU backend rather than the default device."""
+    return bool(on_host) and jax.default_backend() != "cpu"
+
+
+def params_init(model, seed: int, on_host: bool = False, config=None):
+    """(the init program: key data uint32[2] -> params, the key data of
+    ``jax.random.key(seed)`` on the device the init runs on). With ``config`` the program is
+    a ``trace_cache.cached_jit``; its ``eval_shape(key)`` gives the params' shapes without a
+    trace where the trace was kept."""
+    def init(key_data):
+        return policy_lib.init_params(model, jax.random.wrap_key_data(key_data))
+
+    key = jax.random.key_data(jax.random.key(seed))
+    if host_init(on_host):
+        from posa_jax import nn_compiler_options
+        jit, platforms = functools.partial(jax.jit, compiler_options=nn_compiler_options()), \
+            ("cpu",)
+        key = jax.device_put(key, jax.devices("cpu")[0])
+    else:
+        jit, platforms = nn_jit, None
+    if config is None:
+        return jit(init), key
+    return trace_cache.cached_jit(init, "init_params", config, repr(model.end_query_tokens),
+                                  jit=jit, platforms=platforms), key
 
 
 def build_model(config, tokenizer):
     return policy_lib.build_policy(config, tokenizer(config.model.end_query)[0])
 
 
-def make_params(model, config):
-    """The policy's random (or pretrained, see ``posa_jax.weights``) params."""
-    params = random_params(model, config.seed, bool(config.train.init_on_host))
+def make_params(model, config, init=None):
+    """The policy's random (or pretrained, see ``posa_jax.weights``) params; ``init``:
+    ``params_init``'s pair, where the caller has it."""
+    params = random_params(model, config.seed, bool(config.train.init_on_host), config, init)
     if config.pretrained.clip or config.pretrained.dino:
         from posa_jax.pretrained import load_pretrained_into
         params = load_pretrained_into(params, config)
@@ -170,10 +198,14 @@ def build_model_and_params(config, tokenizer):
     return model, make_params(model, config)
 
 
-def abstract_state(model, config, sharding: NamedSharding, ema: bool):
+def abstract_state(model, config, sharding: NamedSharding, ema: bool, init=None):
     """(optimizer, the TrainState's shapes and dtypes placed with ``sharding``), without
-    making any parameters: what a restore and the train step's compile need."""
-    params = jax.eval_shape(lambda: policy_lib.init_params(model, jax.random.key(config.seed)))
+    making any parameters: what a restore and the train step's compile need. The params'
+    shapes come from the init's kept trace where there is one (``params_init``; ``init``:
+    its pair, where the caller has it)."""
+    init, key = init or params_init(model, config.seed, bool(config.train.init_on_host),
+                                    config)
+    params = init.eval_shape(key)
     tx = make_optimizer(config.optim, params)
     shapes = jax.eval_shape(
         lambda p: init_train_state(p, tx, jax.random.PRNGKey(config.seed), ema), params)
@@ -378,7 +410,8 @@ def _train(config, workdir: str, progress: bool) -> dict:
     # spare cores are what it is for.
     model = build_model(config, tokenizer)
     ema = float(config.train.ema_decay) > 0
-    tx, like_state = abstract_state(model, config, repl, ema)
+    init = params_init(model, config.seed, bool(config.train.init_on_host), config)
+    tx, like_state = abstract_state(model, config, repl, ema, init)
     step_fn_raw = make_train_step(model, config, tx)
     # traced once per machine and code version (posa_jax.trace_cache): a warm start skips
     # the trace of the model and its lowering
@@ -421,7 +454,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
         compiling = Precompile(step_fn if n == 1 else multi_fn, like_state, first[2])
     startup["first_batch"] = process_seconds()
     if restored is None:
-        params = make_params(model, config)
+        params = make_params(model, config, init)
         startup["params"] = process_seconds()
         state = initial_state(params, tx, config.seed, repl, ema=ema)
         startup["state"] = process_seconds()
@@ -482,7 +515,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                 phases = ", ".join(f"{k} {v:.1f}" for k, v in startup_phases(startup).items())
                 compiles = compile_cache.CompileClock.read(since=clock_at_start)
                 traced = ", ".join(f"{k} {v}" for k, v in
-                                   trace_cache.sources(step_fn, multi_fn).items())
+                                   trace_cache.sources(init[0], step_fn, multi_fn).items())
                 print(f"[train] first step done {first_step_s:.1f} s after the process "
                       f"started ({phases} s); {compile_summary(compiles)}; traces: {traced}",
                       file=sys.stderr)
@@ -529,7 +562,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                    export=export, devices=n_dev, seconds=time.time() - t0,
                    first_step_seconds=first_step_s, startup_seconds=startup,
                    startup_compiles=compiles,
-                   traces=trace_cache.sources(step_fn, multi_fn),
+                   traces=trace_cache.sources(init[0], step_fn, multi_fn),
                    loader=type(loader).__name__,
                    last=history[-1] if history else None)
     ckpt_lib.write_json(history_path, history)

@@ -105,6 +105,39 @@ def test_a_damaged_file_is_traced_anew_and_the_cache_can_be_switched_off(cache, 
     assert off.program.source == "plain"
 
 
+def test_shapes_come_off_a_kept_trace_without_tracing(cache):
+    cfg = base_config()
+    traced = []
+
+    def counted(state, batch):
+        traced.append(1)
+        return step(state, batch)
+
+    state, batch = inputs()
+    run(trace_cache.cached_jit(counted, "toy_step", cfg))
+    n = len(traced)
+    again = trace_cache.cached_jit(counted, "toy_step", cfg)
+    shapes = again.eval_shape(state, batch)
+    assert again.program.source == "loaded" and len(traced) == n  # no trace of ``counted``
+    want = jax.eval_shape(step, state, batch)
+    assert jax.tree.structure(shapes) == jax.tree.structure(want)
+    assert [(x.shape, x.dtype) for x in jax.tree.leaves(shapes)] == \
+        [(x.shape, x.dtype) for x in jax.tree.leaves(want)]
+
+
+def test_a_trace_kept_for_another_platform_falls_back_to_the_plain_jit(cache, capsys):
+    """A kept program that does not lower here (exported for CUDA, called on the CPU) is
+    replaced by the plain jit before anything runs: the results are the plain jit's."""
+    cfg = base_config()
+    ref_state, ref = run(jax.jit(step))
+    f = trace_cache.cached_jit(step, "toy_step", cfg, platforms=("cuda",), donate_argnums=0)
+    s, m = run(f)
+    assert f.program.source == "plain" and "not cached" in capsys.readouterr().err
+    for a, b in zip(jax.tree.leaves(ref_state), jax.tree.leaves(s)):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    np.testing.assert_allclose([x["loss"] for x in m], [x["loss"] for x in ref], rtol=1e-6)
+
+
 CHILD = """
 import sys, jax, jax.numpy as jnp, numpy as np
 from posa_jax import trace_cache
