@@ -198,14 +198,13 @@ def build_model_and_params(config, tokenizer):
     return model, make_params(model, config)
 
 
-def abstract_state(model, config, sharding: NamedSharding, ema: bool, init=None):
+def abstract_state(model, config, sharding: NamedSharding, ema: bool, init):
     """(optimizer, the TrainState's shapes and dtypes placed with ``sharding``), without
     making any parameters: what a restore and the train step's compile need. The params'
-    shapes come from the init's kept trace where there is one (``params_init``; ``init``:
-    its pair, where the caller has it)."""
-    init, key = init or params_init(model, config.seed, bool(config.train.init_on_host),
-                                    config)
-    params = init.eval_shape(key)
+    shapes come off ``init`` (``params_init``'s pair, with a config): no trace where the
+    init's trace was kept."""
+    program, key = init
+    params = program.eval_shape(key)
     tx = make_optimizer(config.optim, params)
     shapes = jax.eval_shape(
         lambda p: init_train_state(p, tx, jax.random.PRNGKey(config.seed), ema), params)
