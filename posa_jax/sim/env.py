@@ -80,6 +80,16 @@ def refresh(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, d)))
 
 
+# MJX's physics, traced once per process and world: a rollout's trace is mostly MJX (about
+# 20 of a 30 s trace on a CPU), so every later rollout over the same world (another policy,
+# with or without recorded frames, another GraspEnv of the same config) reuses these jaxprs
+# instead of running MJX's Python again. ``inline``: their equations go into the caller's
+# jaxpr as if traced there, so the compiled program is the one it was without them (nested
+# calls instead made a filmed and a plain rollout drift 1e-3 apart at -O0).
+_refresh = jax.jit(refresh, inline=True)
+_mjx_step = jax.jit(mjx.step, inline=True)
+
+
 class GraspEnv:
     """Static holder of the compiled model; all methods are pure in their array arguments."""
 
@@ -166,7 +176,7 @@ class GraspEnv:
         qpos = qpos.at[i.obj_qpos[:, None] + jnp.arange(7)].set(obj)
         ctrl = d.ctrl.at[:7].set(qarm)
         data = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), ctrl=ctrl)
-        data = refresh(self.model_for(scene), data)
+        data = _refresh(self.model_for(scene), data)
         f, b = jnp.array(False), jnp.array(0, jnp.int32)
         return EnvState(data=data, scene=scene, t=b, init_pos=scene.pos, hold=b, success=f,
                         failed=f, knocked=f, done=f)
@@ -182,9 +192,9 @@ class GraspEnv:
 
     def physics(self, m: mjx.Model, data: mjx.Data) -> mjx.Data:
         """`substeps` mjx.step calls in one lax.scan, then refreshed kinematics."""
-        data, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), data, None,
+        data, _ = jax.lax.scan(lambda d, _: (_mjx_step(m, d), None), data, None,
                                length=self.substeps)
-        return refresh(m, data)
+        return _refresh(m, data)
 
     def advance(self, state, action: jax.Array):
         """The physics part of a step shared by every task: validates the [17] action, runs
