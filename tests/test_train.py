@@ -16,7 +16,7 @@ import pytest
 from posa_jax import checkpoint as ckpt_lib
 from posa_jax.data import rlds
 from tests.synthetic import make_episodes
-from tests.synthetic import load_config, xla_default_level
+from tests.synthetic import load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 40
@@ -88,20 +88,21 @@ def test_a_larger_batch_keeps_the_schedule_in_samples():
 
 
 def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
-    """The reference run reads its windows with the host loader (the CPU default), one step
-    per dispatch; the killed run and its resume read the split resident on the device, four
-    steps per dispatch where the checkpoints allow (``lax.scan``): the same final weights.
-    The scan and the single step are two programs, bit-equal at XLA's default level (not at
-    the suite's -O0: weights 6e-4 apart after 40 steps), so these runs compile at that level."""
-    env = xla_default_level()
-    ref = run(cli(tmp_path / "ref", data_dir), env=env)
+    """The reference run reads its windows with the host loader (the CPU default); the killed
+    run and its resume read the split resident on the device. All three take four steps per
+    dispatch where the checkpoints allow (``lax.scan``) and single steps elsewhere, so they run
+    the same programs at the suite's level: the same final weights, bit for bit. (The scan and
+    the single step are two programs: at -O0 four single steps end 6e-4 away after 40 steps,
+    which is why every run here dispatches alike.)"""
+    dispatch = ["--config.train.steps_per_dispatch=4"]
+    ref = run(cli(tmp_path / "ref", data_dir, *dispatch))
     assert ref.returncode == 0, ref.stderr[-3000:]
     assert "the host loader (no accelerator memory" in ref.stderr
-    resident = ["--config.data.loader=device", "--config.train.steps_per_dispatch=4"]
+    resident = ["--config.data.loader=device", *dispatch]
 
     work = tmp_path / "killed"
     proc = subprocess.Popen(cli(work, data_dir, *resident), cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env)
+                            stderr=subprocess.DEVNULL)
     ckpt10 = work / "checkpoints" / "10"
     deadline = time.time() + 600
     while not ckpt10.is_dir() and proc.poll() is None and time.time() < deadline:
@@ -111,7 +112,7 @@ def test_resume_after_sigkill_is_bit_identical(tmp_path, data_dir):
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert not (work / "export").exists()
 
-    again = run(cli(work, data_dir, *resident), env=env)
+    again = run(cli(work, data_dir, *resident))
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resumed" in again.stderr and "the device loader" in again.stderr
     assert "first step done" in again.stderr
