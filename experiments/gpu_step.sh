@@ -12,13 +12,15 @@
 #   E. experiments/bench_policy.py, the paper config: the policy call at batch 1 and the train
 #      step at batch 64;
 #   B. experiments/bench_train.py at A's settings, its step from A's cache: the device step,
-#      the loops, where the loop's shortfall goes, DISPATCH steps per dispatch.
+#      the loops, where the loop's shortfall goes, DISPATCH steps per dispatch;
+#   G. A's cold start once more with XLA's Triton GEMMs off (cuBLAS): at 5dd1b13 they halved
+#      the step's compile (59.0 -> 29.6 s at 512) for 7% less rate.
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh          # A D F
 #   source scripts/device_env.sh && OUT=/tmp/out STAGES="E B" bash experiments/gpu_step.sh
 #
 # Variables: OUT, STAGES (default "A D F"), CONFIG (default configs/sim_grasp.py), TA, TB, TD,
-# TE, TF (each stage's time limit in seconds), DISPATCH (default 8). Every stage writes its
+# TE, TF, TG (each stage's time limit in seconds), DISPATCH (default 8). Every stage writes its
 # JSON and log under OUT as it goes.
 set -uo pipefail
 : "${OUT:?set OUT}"
@@ -52,4 +54,7 @@ want E && stage E_policy_paper "${TE:-250}" python -m experiments.bench_policy \
 want B && JAX_COMPILATION_CACHE_DIR=$CACHE stage B_train "${TB:-300}" \
   python -m experiments.bench_train --config "$CFG" $ARGS --dispatch="${DISPATCH:-8}" \
   --seconds 4 --out "$OUT/bench_train.json"
+want G && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false" \
+  stage G_startup_cublas "${TG:-150}" python -m experiments.bench_startup --config "$CFG" \
+  $ARGS --runs 1 --out "$OUT/bench_startup_cublas.json"
 true
