@@ -6,7 +6,7 @@
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_parity.sh
 #
-# Variables: OUT, EPOCHS (default 8), BATCHES (default 64,256), SEED (default 0), TP (the
+# Variables: OUT, EPOCHS (default 6: about 400 s in all on an H100, at the 40 steps/s of batch 128), BATCHES (default 64,256), SEED (default 0), TP (the
 # parity runs' time limit, default 450 s), WORK (default runs/gpu_parity). A second call on the
 # same warm machine keeps the data and resumes a cut run (batch_parity reuses its workdirs).
 # The JSON ($OUT/batch_parity_gpu.json) is written after every run.
@@ -27,7 +27,7 @@ else
   echo "[gpu_parity] data at $(( SECONDS - s )) s"
 fi
 timeout "${TP:-450}" python -m experiments.batch_parity --config "$CFG" --data "$W/data" \
-  --epochs "${EPOCHS:-8}" --batches "${BATCHES:-64,256}" --workdir "$W/runs_s${SEED:-0}" \
+  --epochs "${EPOCHS:-6}" --batches "${BATCHES:-64,256}" --workdir "$W/runs_s${SEED:-0}" \
   --out "$OUT/batch_parity_gpu.json" --config.seed="${SEED:-0}" > "$OUT/parity.log" 2>&1
 echo "[gpu_parity] parity rc $? at $(( SECONDS - s )) s"
 grep "^\[batch_parity\]" "$OUT/parity.log" | tail -n 12
