@@ -6,10 +6,12 @@
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_parity.sh
 #
-# Variables: OUT, EPOCHS (default 6: about 400 s in all on an H100, at the 40 steps/s of batch 128), BATCHES (default 64,256), SEED (default 0), TP (the
-# parity runs' time limit, default 450 s), WORK (default runs/gpu_parity). A second call on the
-# same warm machine keeps the data and resumes a cut run (batch_parity reuses its workdirs).
-# The JSON ($OUT/batch_parity_gpu.json) is written after every run.
+# Variables: OUT, EPOCHS (default 6: about 400 s in all on an H100, at the 40 steps/s that
+# batch 128 trains at), BATCHES (default 64,256), SEED (default 0), TP (the parity runs' time
+# limit, default 450 s), WORK (default runs/gpu_parity). A second call on the same warm
+# machine keeps the data and a finished run (its training resumes at its end); a run cut by
+# TP starts again, since batch_parity saves no checkpoint before a run's end. The JSON
+# ($OUT/batch_parity_gpu.json) is written after every run.
 set -uo pipefail
 : "${OUT:?set OUT}"
 cd "$(dirname "$0")/.."
