@@ -21,11 +21,12 @@ mkdir -p "$W" "$OUT"
 s=$SECONDS
 nvidia-smi -L > "$OUT/device.txt" 2>&1
 { git rev-parse HEAD; git status --short; } > "$OUT/commit.txt" 2>/dev/null
-if compgen -G "$W/data/*/*/dataset_info.json" > /dev/null; then
+if compgen -G "$W/data/*/*/episodes.json" > /dev/null; then   # as gpu_grasp.sh checks
   echo "[gpu_parity] data already here"
 else
   python -m posa_jax.data.generate --config "$CFG" --config.data.dir="$W/data" \
-    > "$OUT/generate.log" 2>&1 || { echo "[gpu_parity] generate failed"; tail -n 20 "$OUT/generate.log"; exit 1; }
+    > "$OUT/generate.log" 2>&1 \
+    || { echo "[gpu_parity] generate failed"; tail -n 20 "$OUT/generate.log"; exit 1; }
   echo "[gpu_parity] data at $(( SECONDS - s )) s"
 fi
 timeout "${TP:-450}" python -m experiments.batch_parity --config "$CFG" --data "$W/data" \
