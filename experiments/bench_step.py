@@ -5,13 +5,15 @@
         [--config.<key>=<value> ...] [--out experiments/results/bench_step.json]
 
 The variants (``VARIANTS``) switch ``config.optim.flat`` (the optimizer on one raveled
-vector) and ``config.model.scan_layers`` (each transformer's blocks as one ``lax.scan``). For
+vector), ``config.model.scan_layers`` (each transformer's blocks as one ``lax.scan``) and
+the attention kernel of every transformer (``attention_impl``: XLA's or cuDNN's fused one). For
 each batch size and variant, with a persistent compile cache that starts empty (so every
 variant's step is a real compile, ``compiles.cache_hits`` 0, while the parameter init they
 share compiles once): the init, the train step jitted as ``posa_jax.train`` jits it with its
 ``lower`` and ``compile`` timed apart, the optimised program's HLO instruction count, the step's rate on
 one batch already on the device, its kernels (``posa_jax.profiling``: launches per
-step, their summed time, the busiest ops; accelerators only), and the losses of the first
+step, their summed time, the busiest ops, and where in the model they run, by the Flax
+scope of each kernel's HLO instruction; accelerators only), and the losses of the first
 steps from the same params, which every variant must match to rounding (``loss_max_rel_diff``
 against the first variant). The batch comes from a small synthetic RLDS set of the config's
 shapes, read through the real loader. ``--config.<key>=<value>`` overrides every variant.
@@ -42,10 +44,12 @@ from posa_jax.train import (build_model_and_params, data_mesh, initial_state, op
                             shard_batch)
 from posa_jax.training import make_optimizer, make_train_step
 
-from posa_jax.profiling import profile_calls
+from posa_jax.profiling import op_names, profile_calls
 
-# name -> (config.optim.flat, config.model.scan_layers)
-VARIANTS = {"per_leaf": (False, False), "flat": (True, False), "flat_scan": (True, True)}
+# name -> (config.optim.flat, config.model.scan_layers, attention_impl of every transformer)
+VARIANTS = {"per_leaf": (False, False, "xla"), "flat": (True, False, "xla"),
+            "flat_scan": (True, True, "xla"), "flat_cudnn": (True, False, "cudnn")}
+TRANSFORMERS = ("text", "clip_vision", "dino", "flow")
 
 
 def main(argv=None):
@@ -72,7 +76,9 @@ def hlo_size(compiled) -> int | None:
 
 
 def run_variant(cfg, name: str, batch, args, log) -> dict:
-    cfg.optim.flat, cfg.model.scan_layers = VARIANTS[name]
+    cfg.optim.flat, cfg.model.scan_layers, impl = VARIANTS[name]
+    for key in TRANSFORMERS:
+        cfg.model[key].attention_impl = impl
     validate_config(cfg)
     tokenizer = make_tokenizer(cfg)
     mesh = data_mesh()
@@ -97,6 +103,10 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
     compiled = lowered.compile()
     out["compile_s"] = time.perf_counter() - t0
     out["hlo_instructions"] = hlo_size(compiled)
+    try:
+        names = op_names(compiled.as_text())
+    except Exception:  # noqa: BLE001 - not every backend keeps the text
+        names = None
     out["compiles"] = compile_cache.CompileClock.read(since=clock)  # cache_hits must be 0
     t0 = time.perf_counter()
     state, metrics = step(state, batch)  # no compile: the jit's caches serve it
@@ -131,7 +141,7 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
             box["state"], m = step(box["state"], batch)
             return m
 
-        out["kernels"] = k = profile_calls(call, args.profile_calls)
+        out["kernels"] = k = profile_calls(call, args.profile_calls, op_names=names)
         if "kernels_per_call" in k:
             log(f"  {k['kernels_per_call']:.0f} kernels a step, {k['kernel_ms_per_call']:.2f} ms "
                 f"of kernel time in {k['wall_ms_per_call']:.2f} ms ({100 * k['busy_fraction']:.0f}%"
@@ -142,6 +152,11 @@ def run_variant(cfg, name: str, batch, args, log) -> dict:
                                            for t in k["by_class"]))
             log("  top kernels: " + ", ".join(f"{t['kernel'][:60]} {t['ms_per_call']:.2f} ms"
                                               for t in k["top_kernels"][:8]))
+            if "by_scope" in k:
+                log("  by scope: " + ", ".join(f"{t['scope']} {t['ms_per_call']:.2f} ms"
+                                               for t in k["by_scope"][:14]))
+                log("  top scopes: " + "; ".join(f"{t['scope']} {t['ms_per_call']:.2f} ms"
+                                                 for t in k["top_scopes"][:20]))
     return out
 
 

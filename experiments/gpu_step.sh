@@ -7,7 +7,7 @@
 #      step with an empty cache, then twice warm (both load the train step's trace,
 #      posa_jax.trace_cache);
 #   D. experiments/bench_step.py, the flat optimizer (config.optim.flat), batch 512: compile,
-#      rate, kernels by class;
+#      rate, kernels by class and by model scope (VARIANTS: bench_step's, default flat);
 #   F. the same with XLA's Triton GEMMs off (--xla_gpu_enable_triton_gemm=false: cuBLAS);
 #   E. experiments/bench_policy.py, the paper config: the policy call at batch 1 and the train
 #      step at batch 64;
@@ -19,7 +19,7 @@
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh          # A D F
 #   source scripts/device_env.sh && OUT=/tmp/out STAGES="E B" bash experiments/gpu_step.sh
 #
-# Variables: OUT, STAGES (default "A D F"), CONFIG (default configs/sim_grasp.py), TA, TB, TD,
+# Variables: OUT, STAGES (default "A D F"), VARIANTS (D's), CONFIG (default configs/sim_grasp.py), TA, TB, TD,
 # TE, TF, TG (each stage's time limit in seconds), DISPATCH (default 8). Every stage writes its
 # JSON and log under OUT as it goes.
 set -uo pipefail
@@ -43,7 +43,7 @@ want() { [[ " ${STAGES:-A D F} " == *" $1 "* ]]; }
 want A && stage A_startup "${TA:-230}" python -m experiments.bench_startup --config "$CFG" \
   $ARGS --runs 3 --cache "$CACHE" --out "$OUT/bench_startup.json"
 want D && stage D_step_512 "${TD:-180}" python -m experiments.bench_step --config "$CFG" \
-  $ARGS --variants flat --batches 512 --seconds 3 --profile_calls 4 \
+  $ARGS --variants "${VARIANTS:-flat}" --batches 512 --seconds 3 --profile_calls 4 \
   --out "$OUT/bench_step_512.json"
 want F && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false" \
   stage F_step_512_cublas "${TF:-150}" python -m experiments.bench_step --config "$CFG" \

@@ -36,7 +36,8 @@ import orbax.checkpoint as ocp
 # resumed or loaded by a config that agrees on them.
 ARCH_SECTIONS = ("model",)
 # model keys that leave the parameters as they are: free to change on a resume
-ARCH_FREE = ("model.scan_layers",)
+ARCH_FREE = ("model.scan_layers",) + tuple(  # how it is computed, not what
+    f"model.{m}.attention_impl" for m in ("text", "clip_vision", "dino", "flow"))
 # keys outside the model that fix the checkpoint's layout -> the value a saved config without
 # the key was trained with
 LAYOUT_KEYS = {"optim.flat": False}

@@ -47,7 +47,7 @@ def text_config(vocab_size: int, context_length: int, width: int, depth: int, nu
     return ml_collections.ConfigDict(dict(
         vocab_size=vocab_size, context_length=context_length, width=width, depth=depth,
         num_heads=num_heads, mlp_dim=mlp_dim, embed_dim=embed_dim, eos_token_id=eos_token_id,
-        layer_norm_eps=1e-5))
+        layer_norm_eps=1e-5, attention_impl="xla"))
 
 
 def load_config_file(path: str) -> ml_collections.ConfigDict:
@@ -116,7 +116,8 @@ def base_config() -> ml_collections.ConfigDict:
     m.anchor = ml_collections.ConfigDict(dict(dim=32, num_heads=2, bias_init=-2.0))
     # adaln: tau and the non-visual tokens also modulate every block (adaLN-Zero; ours)
     m.flow = ml_collections.ConfigDict(dict(width=32, depth=2, num_heads=2, mlp_ratio=4,
-                                            dropout=0.0, causal=False, adaln=False))
+                                            dropout=0.0, causal=False, adaln=False,
+                                            attention_impl="xla"))
 
     # Local Hugging Face folders (configs/paper.py); empty = random initialisation.
     c.pretrained = ml_collections.ConfigDict(dict(clip="", dino=""))

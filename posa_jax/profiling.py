@@ -12,6 +12,16 @@ as one. Kernels inside a command buffer (a CUDA graph) all carry the buffer's op
 they are also summed by their own kernel name (``top_kernels``) and by what they are
 (``by_class``: matmul, attention, convolution, reduction, elementwise, copy, other). On a host
 without an accelerator plane it returns the wall time alone.
+
+Where in the model a kernel's time goes: XLA names a fusion's kernel after the fusion
+(``loop_add_fusion.3`` -> ``loop_add_fusion_3``), and each instruction of the optimised HLO
+keeps the ``op_name`` of the JAX op it came from, whose path holds the Flax modules
+(``jit(step)/transpose(jvp(PosAPolicy))/clip_vision/block_0/attn/dot_general``).
+``op_names(compiled.as_text())`` reads that map and ``profile_calls(..., op_names=)`` sums
+the kernels by scope as well: ``by_scope`` (the top-level module, forward or backward) and
+``top_scopes`` (the module three levels down with the op, blocks of every depth counted as
+one ``block_*``). Kernels that are not named after an instruction (cuBLAS, cuDNN) count as
+``unmapped``.
 """
 
 from __future__ import annotations
@@ -51,15 +61,48 @@ def kernel_class(name: str) -> str:
     return "other"
 
 
+_INSTRUCTION = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?op_name="([^"]*)"')
+
+
+def op_names(hlo_text: str) -> dict[str, str]:
+    """Instruction name -> its ``op_name`` metadata, from an optimised HLO text, under both
+    spellings ('fusion.3' and the kernel's 'fusion_3')."""
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _INSTRUCTION.match(line)
+        if m:
+            out[m.group(1)] = out[m.group(1).replace(".", "_").replace("-", "_")] = m.group(2)
+    return out
+
+
+def scope(op_name: str, depth: int = 1, with_op: bool = False) -> str:
+    """'jit(step)/transpose(jvp(PosAPolicy))/clip_vision/block_3/attn/dot_general' ->
+    'bwd clip_vision' (depth 1), 'bwd clip_vision/block_*/attn' (depth 3; with_op:
+    '... :: dot_general'). Wrappers (names with parentheses) and Flax method scopes
+    ('PosAPolicy.encode') are dropped; the last part is the op. An op outside every module scopes as '(top)'."""
+    parts = op_name.split("/")
+    direction = "bwd" if any(p.startswith("transpose(") for p in parts) else "fwd"
+    leaf = parts[-1] if parts else ""
+    mods = [re.sub(r"^block_?\d+$", "block_*", p) for p in parts[:-1]
+            if "(" not in p and not re.match(r"^[A-Z]\w*\.\w+$", p)]  # no Class.method
+    mods = [p for p in mods if p not in ("while", "body", "cond", "checkpoint", "remat")]
+    key = f"{direction} {'/'.join(mods[:depth]) or '(top)'}"
+    return f"{key} :: {leaf}" if with_op else key
+
+
 def _top(total: collections.Counter, count: collections.Counter, busy_ns: float, calls: int,
          top: int, key: str) -> list[dict]:
     return [{key: k, "ms_per_call": v / 1e6 / calls, "launches_per_call": count[k] / calls,
              "share": v / busy_ns} for k, v in total.most_common(top)]
 
 
-def summarize(planes, calls: int, wall_s: float, top: int = 15) -> dict:
-    """The kernel totals of ``planes`` (ProfileData planes) over ``calls`` calls."""
+def summarize(planes, calls: int, wall_s: float, top: int = 15,
+              names: dict[str, str] | None = None) -> dict:
+    """The kernel totals of ``planes`` (ProfileData planes) over ``calls`` calls; with
+    ``names`` (``op_names``'s map) also by scope."""
     kernels, busy_ns = 0, 0.0
+    by_scope, count_by_scope = collections.Counter(), collections.Counter()
+    by_leaf, count_by_leaf = collections.Counter(), collections.Counter()
     by_op, count_by_op = collections.Counter(), collections.Counter()
     by_kernel, count_by_kernel = collections.Counter(), collections.Counter()
     by_class, count_by_class = collections.Counter(), collections.Counter()
@@ -80,6 +123,14 @@ def summarize(planes, calls: int, wall_s: float, top: int = 15) -> dict:
                 count_by_kernel[kernel] += 1
                 by_class[kernel_class(kernel)] += ev.duration_ns
                 count_by_class[kernel_class(kernel)] += 1
+                if names is not None:
+                    op_name = names.get(str(ev.name)) or names.get(str(op))
+                    key = scope(op_name) if op_name else "unmapped"
+                    leaf = scope(op_name, 3, True) if op_name else f"unmapped :: {kernel}"
+                    by_scope[key] += ev.duration_ns
+                    count_by_scope[key] += 1
+                    by_leaf[leaf] += ev.duration_ns
+                    count_by_leaf[leaf] += 1
                 kernels += 1
                 busy_ns += ev.duration_ns
                 streams.add((plane.name, line.name))
@@ -94,12 +145,16 @@ def summarize(planes, calls: int, wall_s: float, top: int = 15) -> dict:
                top_kernels=_top(by_kernel, count_by_kernel, busy_ns, calls, top, "kernel"),
                by_class=_top(by_class, count_by_class, busy_ns, calls, len(_CLASSES) + 1,
                              "class"))
+    if names is not None:
+        out.update(by_scope=_top(by_scope, count_by_scope, busy_ns, calls, 40, "scope"),
+                   top_scopes=_top(by_leaf, count_by_leaf, busy_ns, calls, 3 * top, "scope"))
     return out
 
 
-def profile_calls(fn, calls: int = 10, top: int = 15) -> dict:
+def profile_calls(fn, calls: int = 10, top: int = 15,
+                  op_names: dict[str, str] | None = None) -> dict:
     """Runs ``fn()`` (one warm-up call, then ``calls`` traced ones, blocking on the last
-    result) and returns ``summarize``'s dict."""
+    result) and returns ``summarize``'s dict (by scope too, given ``op_names``)."""
     jax.block_until_ready(fn())
     folder = tempfile.mkdtemp(prefix="kernel_profile_")
     with jax.profiler.trace(folder):
@@ -112,4 +167,4 @@ def profile_calls(fn, calls: int = 10, top: int = 15) -> dict:
     if not files:
         return dict(calls=calls, wall_ms_per_call=1e3 * wall / calls, device_planes=[])
     data = jax.profiler.ProfileData.from_file(files[0])
-    return summarize(list(data.planes), calls, wall, top)
+    return summarize(list(data.planes), calls, wall, top, op_names)

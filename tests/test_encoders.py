@@ -172,3 +172,35 @@ def test_scanned_blocks_match_the_unrolled_ones(which):
              for s in (False, True)]
     for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_token_embed_one_hot_equals_the_gather_with_its_gradient(dtype, monkeypatch):
+    """A small vocabulary is looked up by a one-hot matmul: the same rows exactly as the gather
+    of a larger one (the parameter is the same), and the same gradient of the table."""
+    from posa_jax.models import text as text_lib
+    ids = jnp.array([[3, 49, 0, 0, 0], [7, 7, 2, 49, 0]], jnp.int32)
+    embed = text_lib.TokenEmbed(50, 16, dtype)
+    params = embed.init(KEY, ids)
+    assert params["params"]["embedding"].shape == (50, 16)
+    weights = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 16), jnp.float32)
+
+    def run():
+        def f(p):
+            out = embed.apply(p, ids)
+            return jnp.sum(out.astype(jnp.float32) * weights), out
+        return jax.grad(f, has_aux=True)(params)
+
+    grad_hot, out_hot = run()
+    monkeypatch.setattr(text_lib, "ONE_HOT_VOCAB", 10)   # this vocabulary now gathers
+    grad_take, out_take = run()
+    assert out_hot.dtype == dtype
+    np.testing.assert_array_equal(np.asarray(out_hot, np.float32), np.asarray(out_take, np.float32))
+    np.testing.assert_array_equal(
+        np.asarray(out_hot, np.float32),
+        np.asarray(params["params"]["embedding"], np.float32)[np.asarray(ids)].astype(
+            jnp.dtype(dtype)).astype(np.float32))
+    # in bfloat16 the gather's scatter-add sums in bfloat16, the matmul in float32
+    tol = 1e-6 if dtype == jnp.float32 else 1e-2
+    np.testing.assert_allclose(grad_hot["params"]["embedding"],
+                               grad_take["params"]["embedding"], rtol=tol, atol=tol)

@@ -45,3 +45,42 @@ def test_a_host_without_an_accelerator_gives_the_wall_time_alone():
     out = profile_calls(lambda: jnp.ones(3) * 2, calls=2)
     assert out["calls"] == 2 and out["wall_ms_per_call"] > 0
     assert "kernels_per_call" not in out
+
+
+def test_kernels_are_summed_by_the_model_scope_of_their_instruction():
+    import flax.linen as nn
+    import jax
+
+    from posa_jax.profiling import op_names, scope
+
+    class Net(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            x = nn.Dense(16, name="fc")(x)
+            return jnp.sum(nn.LayerNorm(name="ln")(x) ** 2)
+
+    net = Net()
+    params = net.init(jax.random.key(0), jnp.ones((4, 8)))
+    grad = jax.jit(jax.grad(lambda p, x: net.apply(p, x)))
+    names = op_names(grad.lower(params, jnp.ones((4, 8))).compile().as_text())
+    # every instruction is known under the kernel's spelling too, and the backward ops say so
+    fused = [n for n in names if "." in n]
+    assert fused and all(names[n.replace(".", "_")] == names[n] for n in fused)
+    scopes = {scope(v) for v in names.values()}
+    assert {"fwd fc", "fwd ln", "bwd ln"} <= scopes
+    assert scope("jit(s)/transpose(jvp(P))/clip/block_3/attn/dot_general", 3, True) == \
+        "bwd clip/block_*/attn :: dot_general"
+    assert scope("jit(s)/add") == "fwd (top)"
+    # a profile of kernels named after those instructions, plus one that is not (cuBLAS)
+    ln_bwd = next(n for n, v in names.items() if scope(v) == "bwd ln" and "." not in n)
+    fc_fwd = next(n for n, v in names.items() if scope(v) == "fwd fc" and "." not in n)
+    stream = NS(name="Stream #1", events=[_event(ln_bwd, 3000, "command_buffer"),
+                                          _event(fc_fwd, 1000, "command_buffer"),
+                                          _event("sm90_xmma_gemm", 4000, "command_buffer")])
+    out = summarize([NS(name="/device:GPU:0", lines=[stream])], calls=1, wall_s=1e-5,
+                    names=names)
+    got = {t["scope"]: t["share"] for t in out["by_scope"]}
+    assert got == {"unmapped": 0.5, "bwd ln": 0.375, "fwd fc": 0.125}
+    assert "unmapped :: sm90_xmma_gemm" in {t["scope"] for t in out["top_scopes"]}
+    # without the map, no scope keys
+    assert "by_scope" not in summarize([NS(name="/device:GPU:0", lines=[stream])], 1, 1e-5)

@@ -36,7 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import scan_blocks
+from posa_jax.models.vit import attend, scan_blocks
 
 
 def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
@@ -50,10 +50,13 @@ def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0)
 
 class Attention(nn.Module):
     """Multi-head attention: x [B, T, D] attends over kv [B, S, D]; returns ([B, T, D], w [B, T, S]
-    head-averaged weights when ``return_weights``)."""
+    head-averaged weights when ``return_weights``). ``attention_impl`` 'cudnn' runs the fused
+    kernel (``posa_jax.models.vit.attend``) wherever the weights are not asked for; 'xla' (or
+    None) the einsums below."""
 
     num_heads: int
     dtype: Any = jnp.float32
+    attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x, kv, mask=None, return_weights: bool = False, cached=None,
@@ -70,6 +73,9 @@ class Attention(nn.Module):
             k = jnp.concatenate([k, cached[0].astype(k.dtype)], axis=1)
             v = jnp.concatenate([v, cached[1].astype(v.dtype)], axis=1)
         q = dense("query")(x)
+        if self.attention_impl not in (None, "xla") and not return_weights:
+            o = attend(q, k, v, mask is not None, self.attention_impl)
+            return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o), None
         logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32)
         logits = logits / math.sqrt(hd)
         if mask is not None:
@@ -92,13 +98,14 @@ class DecoderBlock(nn.Module):
     causal: bool = False
     sow_cross: bool = False
     dtype: Any = jnp.float32
+    attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x, mem, deterministic: bool = True, cached=None,
                  memory_only: bool = False, cond=None):
         """``memory_only``: the cross-attention (keys, values) of ``mem`` (x unused); else the
         block's output, with ``cached`` memory keys/values appended after ``mem``'s own."""
-        cross = Attention(self.num_heads, self.dtype, name="cross_attn")
+        cross = Attention(self.num_heads, self.dtype, self.attention_impl, name="cross_attn")
         if memory_only:
             return cross(mem, mem, kv_only=True)
         t = x.shape[1]
@@ -121,7 +128,8 @@ class DecoderBlock(nn.Module):
             return ln(name)(y) * (1.0 + scale) + shift
 
         h = norm("ln1", 0, x)
-        h, _ = Attention(self.num_heads, self.dtype, name="self_attn")(h, h, mask)
+        h, _ = Attention(self.num_heads, self.dtype, self.attention_impl, name="self_attn")(
+            h, h, mask)
         x = x + mod[0][2] * drop(h)
         h, w = cross(norm("ln2", 1, x), mem, return_weights=self.sow_cross, cached=cached)
         if self.sow_cross:
@@ -151,12 +159,14 @@ class FlowTransformer(nn.Module):
     adaln: bool = False       # adaLN-Zero conditioning on tau and the global tokens
     global_tokens: int = 0    # the last this-many observation tokens (state, keypoints, oracle)
     scan: bool = False        # all blocks but the last as one lax.scan (vit.scan_blocks)
+    attention_impl: str | None = None   # 'cudnn': the fused kernel (Attention)
     dtype: Any = jnp.float32
 
     def _block(self, i: int, **kw) -> DecoderBlock:
         kw.setdefault("name", f"block{i}")
         return DecoderBlock(self.num_heads, self.mlp_ratio, self.dropout, self.causal,
-                            sow_cross=(i == self.depth - 1), dtype=self.dtype, **kw)
+                            sow_cross=(i == self.depth - 1), dtype=self.dtype,
+                            attention_impl=self.attention_impl, **kw)
 
     @nn.compact
     def __call__(self, x_tau: jnp.ndarray | None, tau: jnp.ndarray | None, obs_tokens,

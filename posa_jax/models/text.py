@@ -21,6 +21,35 @@ import jax.numpy as jnp
 from posa_jax.models.vit import Block, run_blocks
 
 
+ONE_HOT_VOCAB = 4096  # vocabularies up to this size embed by a one-hot matmul (TokenEmbed)
+
+
+class TokenEmbed(nn.Module):
+    """Token ids int [B, L] -> rows of ``embedding`` [vocab, width] in ``dtype``: [B, L, width].
+
+    The parameter is ``nn.Embed``'s (same name, shape and init). A vocabulary of up to
+    ``ONE_HOT_VOCAB`` ids is looked up as one_hot(ids) @ embedding, which gives the same rows
+    exactly (one 1 per row, at HIGHEST precision) and whose gradient is a matmul. A gather's
+    gradient is a scatter-add, and with the pad id repeated over most of each row of ids, its
+    atomic adds collide on a GPU. A larger vocabulary (CLIP's 49,408) is gathered: its one-hot
+    matrix would be [B, L, vocab]."""
+
+    vocab_size: int
+    width: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, token_ids: jax.Array) -> jax.Array:
+        table = self.param("embedding", nn.initializers.normal(0.02),
+                           (self.vocab_size, self.width), jnp.float32)
+        if self.vocab_size > ONE_HOT_VOCAB:
+            return jnp.take(table, token_ids, axis=0).astype(self.dtype)
+        hot = jax.nn.one_hot(token_ids, self.vocab_size, dtype=self.dtype)
+        return jnp.einsum("blv,vd->bld", hot, table.astype(self.dtype),
+                          precision=jax.lax.Precision.HIGHEST,
+                          preferred_element_type=jnp.float32).astype(self.dtype)
+
+
 class TextEncoder(nn.Module):
     """``__call__(token_ids int32 [B, L])``, L <= context_length, returns a dict:
       'tokens' [B, L, width]     final layernorm applied;
@@ -55,8 +84,7 @@ class TextEncoder(nn.Module):
         length = shape[1]
         init = nn.initializers.normal(0.02)
 
-        x = nn.Embed(self.vocab_size, self.width, embedding_init=init, dtype=dtype,
-                     name="token_embedding")(token_ids)
+        x = TokenEmbed(self.vocab_size, self.width, dtype, name="token_embedding")(token_ids)
         pos = self.param("pos_embedding", init, (self.context_length, self.width), jnp.float32)
         x = x + pos[:length].astype(dtype)[None]
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, self.mlp_act,  # noqa: E731
