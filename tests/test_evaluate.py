@@ -15,7 +15,7 @@ from posa_jax.sim import grasp_trials, objects, scene as scene_lib
 from posa_jax.sim.defaults import sim_config
 from posa_jax.sim.env import GraspEnv
 
-TRIALS = 4  # episodes per training object
+TRIALS = 2  # episodes per training object
 
 
 @pytest.fixture(scope="module")

@@ -84,3 +84,33 @@ def test_kernels_are_summed_by_the_model_scope_of_their_instruction():
     assert "unmapped :: sm90_xmma_gemm" in {t["scope"] for t in out["top_scopes"]}
     # without the map, no scope keys
     assert "by_scope" not in summarize([NS(name="/device:GPU:0", lines=[stream])], 1, 1e-5)
+
+
+def test_hlo_traffic_sums_the_bytes_each_instruction_writes_by_scope():
+    """experiments/hlo_traffic.py on a real compiled step: result bytes in closed form, every
+    module's forward and backward present, fused computations' insides not counted."""
+    import flax.linen as nn
+    import jax
+
+    from experiments.hlo_traffic import instructions, result_bytes, traffic
+
+    assert result_bytes("bf16[8,145,128]{2,1,0}") == 8 * 145 * 128 * 2
+    assert result_bytes("(f32[4,4]{1,0}, s32[])") == 64 + 4
+
+    class Net(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            h = jax.nn.gelu(nn.Dense(256, name="wide")(x))
+            return jnp.sum(nn.Dense(4, name="narrow")(h) ** 2)
+
+    net = Net()
+    params = net.init(jax.random.key(0), jnp.ones((64, 32)))
+    text = jax.jit(jax.grad(lambda p, x: net.apply(p, x))).lower(
+        params, jnp.ones((64, 32))).compile().as_text()
+    rows = list(instructions(text))
+    assert rows and all(nbytes >= 0 for _, _, nbytes, _ in rows)
+    out = traffic(text)
+    got = {r["scope"]: r["gb"] for r in out["by_scope"]}
+    assert {"fwd wide", "bwd wide", "fwd narrow"} <= set(got)
+    assert got["fwd wide"] >= 64 * 256 * 4 / 1e9   # the [64, 256] float32 activation at least
+    assert abs(sum(got.values()) - out["total_gb"]) < 1e-12

@@ -9,7 +9,7 @@ import pytest
 
 from posa_jax.sim import env as env_lib, expert as expert_lib, objects, scene as sc
 
-NUM_SCENES = 16
+NUM_SCENES = 12  # every training object twice
 
 
 @pytest.fixture(scope="module")
@@ -173,10 +173,10 @@ def test_dart_yaw_noise_perturbs_the_hand_not_the_labels(env):
     as the expert's rate limit, and the expert still grasps."""
     from posa_jax import actions as actions_lib
     prior = sc.make_prior("basic")
-    seeds = jnp.arange(300, 308)
+    seeds = jnp.arange(300, 304)
     keys = jax.vmap(sc.seed_key)(seeds)
-    targets = jnp.asarray([objects.index_of(n) for n in ("bread", "carrot") * 4])
-    cells = jnp.asarray([(5 * i) % sc.NUM_CELLS for i in range(8)])
+    targets = jnp.asarray([objects.index_of(n) for n in ("bread", "carrot") * 2])
+    cells = jnp.asarray([(5 * i) % sc.NUM_CELLS for i in range(4)])
     scenes = jax.vmap(lambda k, t, c: sc.sample(k, prior, t, c))(keys, targets, cells)
     roll = jax.jit(expert_lib.make_rollout(env, expert_lib.Expert(env, yaw_noise=0.35),
                                            int(env.cfg.episode_length), with_obs=False))

@@ -50,9 +50,11 @@ def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0)
 
 class Attention(nn.Module):
     """Multi-head attention: x [B, T, D] attends over kv [B, S, D]; returns ([B, T, D], w [B, T, S]
-    head-averaged weights when ``return_weights``). ``attention_impl`` 'cudnn' runs the fused
-    kernel (``posa_jax.models.vit.attend``) wherever the weights are not asked for; 'xla' (or
-    None) the einsums below."""
+    head-averaged weights when ``return_weights``). ``mask``: None or the causal [1, 1, T, T]
+    one. ``attention_impl`` 'cudnn' runs the fused kernel (``posa_jax.models.vit.attend``)
+    wherever the weights are not asked for; 'xla' (or None) the einsums below. (Through
+    ``attend``, XLA's attention gives the same numbers on the CPU, bit for bit, but there the
+    flow's forward writes 9% more bytes: ``experiments/results/hlo_traffic_cpu_sim_grasp*``.)"""
 
     num_heads: int
     dtype: Any = jnp.float32
