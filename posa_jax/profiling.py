@@ -79,7 +79,8 @@ def scope(op_name: str, depth: int = 1, with_op: bool = False) -> str:
     """'jit(step)/transpose(jvp(PosAPolicy))/clip_vision/block_3/attn/dot_general' ->
     'bwd clip_vision' (depth 1), 'bwd clip_vision/block_*/attn' (depth 3; with_op:
     '... :: dot_general'). Wrappers (names with parentheses) and Flax method scopes
-    ('PosAPolicy.encode') are dropped; the last part is the op. An op outside every module scopes as '(top)'."""
+    ('PosAPolicy.encode') are dropped; the last part is the op. An op outside every module
+    scopes as '(top)'."""
     parts = op_name.split("/")
     direction = "bwd" if any(p.startswith("transpose(") for p in parts) else "fwd"
     leaf = parts[-1] if parts else ""
@@ -124,7 +125,10 @@ def summarize(planes, calls: int, wall_s: float, top: int = 15,
                 by_class[kernel_class(kernel)] += ev.duration_ns
                 count_by_class[kernel_class(kernel)] += 1
                 if names is not None:
-                    op_name = names.get(str(ev.name)) or names.get(str(op))
+                    # a kernel of a command buffer is known by its own name only: the
+                    # buffer's op would name the buffer's first instruction
+                    op_name = names.get(str(ev.name)) or (
+                        None if str(op).startswith("command_buffer") else names.get(str(op)))
                     key = scope(op_name) if op_name else "unmapped"
                     leaf = scope(op_name, 3, True) if op_name else f"unmapped :: {kernel}"
                     by_scope[key] += ev.duration_ns
