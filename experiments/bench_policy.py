@@ -216,7 +216,7 @@ def main():
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
     impl = "xla" if args.quick else args.attention
-    for name in ("clip_vision", "dino"):
+    for name in ("text", "clip_vision", "dino", "flow"):
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,

@@ -2,8 +2,7 @@
 # Installs the project (and the system GL library MuJoCo's reference renderer needs) into
 # .venv, then runs the test suite in POSA_TEST_WORKERS pytest-xdist workers (default 2, one per
 # core of the CI machine; each test file stays in one worker, so its module fixtures are built
-# once, and files that compile the same programs share one: tests/conftest.py; 0 runs in this
-# process). Extra arguments go to pytest.
+# once; 0 runs in this process). Extra arguments go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && ! ldconfig -p | grep -q libOSMesa.so; then
@@ -12,4 +11,4 @@ fi
 [ -d .venv ] || python3 -m venv .venv
 . .venv/bin/activate
 pip install -q --disable-pip-version-check -e ".[dev]"
-exec python -m pytest -q -n "${POSA_TEST_WORKERS:-2}" --dist loadgroup "$@"
+exec python -m pytest -q -n "${POSA_TEST_WORKERS:-2}" --dist loadfile "$@"

@@ -117,20 +117,3 @@ def pytest_runtest_protocol(item, nextitem):
             f.write(json.dumps(dict(worker=os.environ.get("PYTEST_XDIST_WORKER", "main"),
                                     test=item.nodeid, start=t0, end=time.time(),
                                     compile_s=round(_COMPILE_SECONDS[0] - c0, 2))) + "\n")
-
-
-# Test files that compile the same MJX programs run in one pytest-xdist worker, one after the
-# other, so the later one loads the earlier one's programs from the session's compile cache
-# (in two workers at once, both compiled them: about 60 s each on the 2-core machine). Here:
-# the 3-env, 130-step expert rollout of test_sim_physics' grasp_rollout, which
-# test_closed_loop_checks' expert rerun compiles too.
-_SAME_WORKER = {"test_closed_loop_checks.py": "test_sim_physics.py"}
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(config, items):
-    """Each test file is one pytest-xdist group (``--dist loadgroup``, scripts/test.sh), so its
-    module fixtures are built once, in one worker; the files of ``_SAME_WORKER`` share one."""
-    for item in items:
-        name = item.path.name
-        item.add_marker(pytest.mark.xdist_group(_SAME_WORKER.get(name, name)))

@@ -9,7 +9,8 @@ over the chunk is bidirectional by default (``causal`` switches to Diffusion Pol
 a flow field has no reason to be causal in the chunk index).
 
 The last block's cross-attention weights averaged over heads are sown into the
-``intermediates`` collection as ``cross_attn_weights`` [B, T, S] (paper Figure 3).
+``intermediates`` collection as ``cross_attn_weights`` [B, T, S] (paper Figure 3), when that
+collection is mutable.
 
 Time convention (paper): x_tau = (1 - tau) z0 + tau A, tau = 0 is noise and tau = 1 data;
 ``euler_sample`` integrates dx/dtau = v from 0 to 1 in equal steps.
@@ -133,8 +134,11 @@ class DecoderBlock(nn.Module):
         h, _ = Attention(self.num_heads, self.dtype, self.attention_impl, name="self_attn")(
             h, h, mask)
         x = x + mod[0][2] * drop(h)
-        h, w = cross(norm("ln2", 1, x), mem, return_weights=self.sow_cross, cached=cached)
-        if self.sow_cross:
+        # the weights only where they are collected (apply(..., mutable="intermediates")):
+        # elsewhere this attention may run a fused kernel too
+        sow = self.sow_cross and self.is_mutable_collection("intermediates")
+        h, w = cross(norm("ln2", 1, x), mem, return_weights=sow, cached=cached)
+        if sow:
             self.sow("intermediates", "cross_attn_weights", w)
         x = x + mod[1][2] * drop(h)
         h = norm("ln3", 2, x)
