@@ -23,7 +23,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
-from posa_jax.config import load_config_file  # noqa: E402
+from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
@@ -216,7 +216,7 @@ def main():
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
     impl = "xla" if args.quick else args.attention
-    for name in ("text", "clip_vision", "dino", "flow"):
+    for name in ATTENTION_MODULES:
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,

@@ -35,7 +35,7 @@ from ml_collections import config_flags
 
 import posa_jax  # noqa: F401
 from posa_jax import compile_cache
-from posa_jax.config import validate_config
+from posa_jax.config import ATTENTION_MODULES, validate_config
 from posa_jax.data.synthetic import write_dataset
 from posa_jax.jit import nn_jit
 from posa_jax.provenance import provenance
@@ -49,7 +49,6 @@ from posa_jax.profiling import op_names, profile_calls
 # name -> (config.optim.flat, config.model.scan_layers, attention_impl of every transformer)
 VARIANTS = {"per_leaf": (False, False, "xla"), "flat": (True, False, "xla"),
             "flat_scan": (True, True, "xla"), "flat_cudnn": (True, False, "cudnn")}
-TRANSFORMERS = ("text", "clip_vision", "dino", "flow")
 
 
 def main(argv=None):
@@ -77,7 +76,7 @@ def hlo_size(compiled) -> int | None:
 
 def run_variant(cfg, name: str, batch, args, log) -> dict:
     cfg.optim.flat, cfg.model.scan_layers, impl = VARIANTS[name]
-    for key in TRANSFORMERS:
+    for key in ATTENTION_MODULES:
         cfg.model[key].attention_impl = impl
     validate_config(cfg)
     tokenizer = make_tokenizer(cfg)

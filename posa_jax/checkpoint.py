@@ -32,12 +32,14 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from posa_jax.config import ATTENTION_MODULES
+
 # Config sections that define the parameter tree and the data layout: a checkpoint can only be
 # resumed or loaded by a config that agrees on them.
 ARCH_SECTIONS = ("model",)
 # model keys that leave the parameters as they are: free to change on a resume
 ARCH_FREE = ("model.scan_layers",) + tuple(  # how it is computed, not what
-    f"model.{m}.attention_impl" for m in ("text", "clip_vision", "dino", "flow"))
+    f"model.{m}.attention_impl" for m in ATTENTION_MODULES)
 # keys outside the model that fix the checkpoint's layout -> the value a saved config without
 # the key was trained with
 LAYOUT_KEYS = {"optim.flat": False}

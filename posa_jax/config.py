@@ -27,6 +27,8 @@ from typing import Any
 import ml_collections
 
 REFINE_MODES = ("union", "task", "end", "max", "none")
+# the model sections with an ``attention_impl`` key (the kernel of each transformer's attention)
+ATTENTION_MODULES = ("text", "clip_vision", "dino", "flow")
 REFINE_GATES = ("soft", "hard", "hard_relative")
 BACKBONES = ("dino", "clip")
 
