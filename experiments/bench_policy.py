@@ -205,7 +205,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="experiments/results/bench_policy.json")
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--attention", default="cudnn", help="bf16 attention implementation")
+    ap.add_argument("--attention", default="cudnn", help="bf16 attention implementation of "
+                    "the --attention_modules")
+    # The vision encoders only: with cuDNN in all four the paper call took 12.91 ms against
+    # 10.28 ms (H100, results/gpu/step_h100_3a6611e): cuDNN refuses the text's 77 and 3 tokens
+    # and the flow's short sequences, which then run padded to 64.
+    ap.add_argument("--attention_modules", default="clip_vision,dino",
+                    help=f"comma-separated subset of {','.join(ATTENTION_MODULES)}; the others "
+                    "keep XLA's attention")
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
@@ -216,10 +223,15 @@ def main():
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
     impl = "xla" if args.quick else args.attention
-    for name in ATTENTION_MODULES:
+    fused = [m for m in args.attention_modules.split(",") if m]
+    if set(fused) - set(ATTENTION_MODULES):
+        raise SystemExit(f"--attention_modules={args.attention_modules}: valid names are "
+                         f"{', '.join(ATTENTION_MODULES)}")
+    for name in fused:
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
+               attention_modules=fused,
                batch_images_per_sample=2)
     print(json.dumps(res), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

@@ -19,7 +19,8 @@
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh          # A D F
 #   source scripts/device_env.sh && OUT=/tmp/out STAGES="E B" bash experiments/gpu_step.sh
 #
-# Variables: OUT, STAGES (default "A D F"), VARIANTS (D's), CONFIG (default configs/sim_grasp.py), TA, TB, TD,
+# Variables: OUT, STAGES (default "A D F"), VARIANTS (D's), CONFIG (default configs/sim_grasp.py),
+# EXTRA (more --config.<key>=<value> overrides for A, B, D, F and G), TA, TB, TD,
 # TE, TF, TG (each stage's time limit in seconds), DISPATCH (default 8). Every stage writes its
 # JSON and log under OUT as it goes.
 set -uo pipefail
@@ -27,7 +28,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p "$OUT"
 CFG=${CONFIG:-configs/sim_grasp.py}
-ARGS="--config.train.init_on_host=True --config.train.batch_size=256"
+ARGS="--config.train.init_on_host=True --config.train.batch_size=256 ${EXTRA:-}"
 CACHE=$(mktemp -d /tmp/gpu_step_cache_XXXX)
 s=$SECONDS
 nvidia-smi -L > "$OUT/device.txt" 2>&1
