@@ -212,3 +212,16 @@ def test_action_width_is_checked(env):
         env.step(st, jnp.zeros(16))
     with pytest.raises(ValueError, match="17"):
         jax.vmap(env.step)(jax.tree_util.tree_map(lambda x: x[None], st), jnp.zeros((1, 18)))
+
+
+def test_envs_of_one_world_share_one_mjx_model(env):
+    """Every env of a world holds the same MJX model object. MJX keeps the model's index arrays
+    as static metadata compared by content, so with a model apiece a second env's rollout took
+    the first's cached traces and lowered to other HLO: the persistent cache missed it across
+    processes (test_closed_loop_checks' expert rerun is this file's grasp rollout)."""
+    from posa_jax.sim.env import GraspEnv
+    again = GraspEnv(env.cfg)
+    assert again.mjx_model is env.mjx_model
+    other = env.cfg.copy_and_resolve_references()
+    other.num_slots = 2
+    assert GraspEnv(other).mjx_model.nbody == env.mjx_model.nbody - 3

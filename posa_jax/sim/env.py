@@ -28,6 +28,8 @@ step limit. A finished episode's physics state is frozen (later steps are no-ops
 
 from __future__ import annotations
 
+import functools
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -90,6 +92,17 @@ _refresh = jax.jit(refresh, inline=True)
 _mjx_step = jax.jit(mjx.step, inline=True)
 
 
+@functools.lru_cache(maxsize=8)
+def _shared_mjx_model(num_slots: int, box_pairs: tuple) -> mjx.Model:
+    """The MJX model of ``assets.load_model``, put once per process and shared by every env of
+    that world. MJX keeps the model's index arrays as static pytree metadata, compared by
+    content; JAX's trace caches then hand a second env's trace the first env's arrays, and the
+    program lowers to other HLO (the constants the two envs' arrays make are not merged). With
+    one model object, a rollout lowers to the same program whichever env traces it first, so
+    the persistent compilation cache finds it in another process. Treat as read-only."""
+    return mjx.put_model(assets.load_model(num_slots, box_pairs))
+
+
 class GraspEnv:
     """Static holder of the compiled model; all methods are pure in their array arguments."""
 
@@ -97,7 +110,7 @@ class GraspEnv:
         self.cfg = config
         self.box_pairs = tuple(tuple(int(v) for v in p) for p in config.get("box_pairs", ()))
         self.mj_model = assets.load_model(int(config.num_slots), self.box_pairs)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        self.mjx_model = _shared_mjx_model(int(config.num_slots), self.box_pairs)
         self.ids = assets.model_ids(self.mj_model)
         self.cat = {k: jnp.asarray(v) for k, v in objects.catalog_arrays().items()}
         self.substeps = int(config.substeps)
