@@ -138,23 +138,38 @@ def main():
     for b in [args.reference] + [b for b in batches if b != args.reference]:
         workdir = os.path.join(args.workdir, f"b{b}_e{args.epochs:g}")
         run = run_one(args, b, workdir, overrides)
+        result["runs"][str(b)] = run      # written before the rejudging: a cut keeps the run
+        write(result, args.out)
+        print(f"[batch_parity] batch {b}: trained in {run['seconds']:.0f} s, val loss in its own "
+              f"batches {run['val']['val_loss']:.4f}; rejudging in batches of "
+              f"{args.val_batch or args.reference}", flush=True)
+        t0 = time.time()
         run["val_common"] = common_val(workdir, args.data, args.val_batch or args.reference,
                                        args.val_windows)
-        result["runs"][str(b)] = run
+        run["val_common_seconds"] = round(time.time() - t0, 1)
         ref = result["runs"].get(str(args.reference))
         for key in ref["val_common"]:
             if key.startswith("val_"):
-                run[f"{key}_vs_reference"] = run["val_common"][key] / ref["val_common"][key]
-        run["parts_vs_reference"] = {k: v / ref["val_common"]["parts"][k]
+                run[f"{key}_vs_reference"] = ratio(run["val_common"][key], ref["val_common"][key])
+        run["parts_vs_reference"] = {k: ratio(v, ref["val_common"]["parts"][k])
                                      for k, v in run["val_common"]["parts"].items()}
         print(f"[batch_parity] batch {b}: {run['steps']} steps in {run['seconds']:.0f} s, "
               f"val loss in batches of {run['val_common']['batch']} "
               f"{run['val_common']['val_loss']:.4f} (x{run['val_loss_vs_reference']:.3f} of "
               f"batch {args.reference}); in its own batches {run['val']['val_loss']:.4f}",
               flush=True)
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=2)
+        write(result, args.out)
     print(f"[batch_parity] wrote {args.out}")
+
+
+def ratio(value: float, reference: float):
+    """value / reference, None where the reference is 0 (a loss part the config switches off)."""
+    return value / reference if reference else None
+
+
+def write(result: dict, path: str) -> None:
+    with open(path, "w") as f:
+        json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":
