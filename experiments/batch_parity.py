@@ -94,8 +94,8 @@ LOSS_PARTS = ("action", "focal", "contrastive", "keypoint", "grasp", "anchor")
 
 
 def _val_with_parts(model):
-    """train.make_val_loss's (params, batch, i) -> (loss, metrics), the same rng key i, with
-    the loss's parts (``LOSS_PARTS``) among the metrics."""
+    """train.make_val_loss's (params, batch, i) -> (loss, metrics), the same rng key i (traced:
+    one compile for every batch), with the loss's parts (``LOSS_PARTS``) among the metrics."""
     import jax
 
     from posa_jax.jit import nn_jit
@@ -106,7 +106,7 @@ def _val_with_parts(model):
         loss, metrics = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
         return loss, {k: metrics[k] for k in VAL_METRICS + LOSS_PARTS if k in metrics}
 
-    return nn_jit(parts, static_argnums=2)
+    return nn_jit(parts)
 
 
 def main():

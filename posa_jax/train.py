@@ -343,12 +343,13 @@ VAL_METRICS = ("action", "keypoint", "grasp_point_cm", "grasp_yaw_deg")
 
 def make_val_loss(model):
     """Jitted (params, batch, i) -> (the batch's loss, its ``VAL_METRICS``) with the fixed rng
-    key i (static)."""
+    key ``PRNGKey(i)``. ``i`` is traced, so one program serves every validation batch (static,
+    it compiled once per batch index: 16 compiles at the end of a run with val_batches=16)."""
     def _val(params, batch, i):
         loss, metrics = policy_lib.compute_loss(model, params, batch, jax.random.PRNGKey(i))
         return loss, {k: metrics[k] for k in VAL_METRICS if k in metrics}
 
-    return nn_jit(_val, static_argnums=2)
+    return nn_jit(_val)
 
 
 def evaluate_loss(eval_fn, state, loader, sharding, num_batches: int) -> tuple[float, dict]:

@@ -528,3 +528,17 @@ def test_scanned_layers_keep_the_parameter_tree(tiny):
         shapes.append(jax.eval_shape(lambda m=model: P.init_params(m, jax.random.key(0))))
     assert jax.tree.structure(shapes[0]) == jax.tree.structure(shapes[1])
     assert jax.tree.leaves(shapes[0]) == jax.tree.leaves(shapes[1])
+
+
+def test_validation_compiles_once_for_every_batch(tiny):
+    """``train.make_val_loss``: batch i's fixed key is traced, so the batches of a validation
+    share one program (a static index compiled once per batch); the key still follows i."""
+    from posa_jax.train import make_val_loss
+    _, model, params, batch = tiny
+    val = make_val_loss(model)
+    losses = [float(val(params, batch, i)[0]) for i in (0, 1, 2, 0)]
+    assert val._cache_size() == 1, "the validation recompiled for another batch index"
+    assert losses[0] == losses[3] and len(set(losses[:3])) == 3
+    static = jax.jit(lambda p, b, i: P.compute_loss(model, p, b, jax.random.PRNGKey(i))[0],
+                     static_argnums=2)
+    assert np.isclose(float(static(params, batch, 1)), losses[1], rtol=1e-5)
