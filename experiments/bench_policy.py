@@ -26,6 +26,7 @@ import posa_jax  # noqa: E402,F401
 from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
+from posa_jax.profiling import op_names, profile_calls  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 from posa_jax.train import data_mesh, initial_state  # noqa: E402
@@ -216,8 +217,8 @@ def main():
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
-                    "train, call1_unrolled, call1_nocache, call32, train_rest (default: all, in that "
-                    "order)")
+                    "train, call1_qkv, call1_unrolled, call1_nocache, call32, train_rest (default: all, in "
+                    "that order)")
     args = ap.parse_args()
     repeats = 5 if args.quick else args.repeats
     config = load_config(args.quick)
@@ -255,24 +256,42 @@ def main():
     log(f"paper policy: {res['params']:,} parameters drawn")
     res["policy_call"], res["train_step"] = {}, {}
 
-    def policy_call(b: int, unroll: bool, cache: bool = True):
-        call = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r, unroll=unroll,
+    def policy_call(b: int, unroll: bool, cache: bool = True, fused: bool = False):
+        mdl = model
+        if fused:  # the same parameters through one matmul per attention's projections
+            cfg = config.copy_and_resolve_references()
+            cfg.model.fused_qkv = True
+            mdl = P.build_policy(cfg, [49406, 320, 49407])
+        call = jax.jit(lambda p, o, r: P.sample_actions(mdl, p, o, r, unroll=unroll,
                                                         cache_memory=cache))
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
                if k in P.OBS_KEYS}
         lowered = call.lower(params, obs, jax.random.key(1))
         compiled = lowered.compile()
-        name = f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
+        name = (f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
+                + ("_qkv" if fused else ""))
         log(f"policy call {name}: compiled")
         # timed through the jit, as a caller calls it: on an H100 the AOT object's own calls
         # ran at 60 ms against a 27 ms train step (results/gpu/step_h100_78cf1bf)
         med, p90 = timed(call, params, obs, jax.random.key(1), repeats=repeats)
         aot_med, _ = timed(compiled, params, obs, jax.random.key(1), repeats=repeats)
+        # where the call's time goes: its kernels' summed time against the wall (the calls
+        # are queued back to back here, so the wall is the rate's, not the latency's)
+        profile = profile_calls(lambda: call(params, obs, jax.random.key(1)), calls=10,
+                                op_names=op_names(compiled.as_text()))
         res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
                                         aot_object_median_ms=1e3 * aot_med,
                                         flow_steps=config.loss.flow_steps, unrolled=unroll,
                                         memory_cache=cache,
-                                        program=program_stats(lowered, compiled, med))
+                                        program=program_stats(lowered, compiled, med),
+                                        profile=profile)
+        if "kernel_ms_per_call" in profile:
+            log(f"policy call {name}: {profile['kernels_per_call']:.0f} kernels, "
+                f"{profile['kernel_ms_per_call']:.2f} ms of kernels in "
+                f"{profile['wall_ms_per_call']:.2f} ms a call; by class "
+                + ", ".join(f"{t['class']} {t['ms_per_call']:.2f}" for t in profile["by_class"])
+                + "; by scope " + ", ".join(f"{t['scope']} {t['ms_per_call']:.2f}"
+                                            for t in profile.get("by_scope", [])[:10]))
         log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f}); through the AOT "
             f"object {1e3 * aot_med:.2f} ms")
 
@@ -310,6 +329,7 @@ def main():
     train_batches = [8] if args.quick else [int(x) for x in args.train_batches.split(",")]
     jobs = [("call1", lambda: policy_call(1, False)),
             ("train", lambda: train_step(train_batches[0])),
+            ("call1_qkv", lambda: policy_call(1, False, fused=True)),
             ("call1_unrolled", lambda: policy_call(1, True)),
             ("call1_nocache", lambda: policy_call(1, False, cache=False)),
             ("call32", lambda: policy_call(32, False))]

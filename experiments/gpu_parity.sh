@@ -8,7 +8,8 @@
 #
 # Variables: OUT, EPOCHS (default 6: about 400 s in all on an H100, at the 40 steps/s that
 # batch 128 trains at), BATCHES (default 64,256), SEED (default 0), TP (the parity runs' time
-# limit, default 450 s), WORK (default runs/gpu_parity). A second call on the same warm
+# limit, default 450 s), WORK (default runs/gpu_parity), EXTRA (more --config.<key>=<value>
+# overrides for every run, e.g. --config.train.init_on_host=True). A second call on the same warm
 # machine keeps the data and a finished run (its training resumes at its end); a run cut by
 # TP starts again, since batch_parity saves no checkpoint before a run's end. The JSON
 # ($OUT/batch_parity_gpu.json) is written after every run.
@@ -31,7 +32,8 @@ else
 fi
 timeout "${TP:-450}" python -m experiments.batch_parity --config "$CFG" --data "$W/data" \
   --epochs "${EPOCHS:-6}" --batches "${BATCHES:-64,256}" --workdir "$W/runs_s${SEED:-0}" \
-  --out "$OUT/batch_parity_gpu.json" --config.seed="${SEED:-0}" > "$OUT/parity.log" 2>&1
+  --out "$OUT/batch_parity_gpu.json" --config.seed="${SEED:-0}" ${EXTRA:-} \
+  > "$OUT/parity.log" 2>&1
 echo "[gpu_parity] parity rc $? at $(( SECONDS - s )) s"
 grep "^\[batch_parity\]" "$OUT/parity.log" | tail -n 12
 cp "$W"/runs_s"${SEED:-0}"/*.log "$OUT/" 2>/dev/null

@@ -110,6 +110,10 @@ def base_config() -> ml_collections.ConfigDict:
     # layout, same numbers to rounding; the compiler sees one block per stack: a shorter
     # compile, posa_jax.models.vit.scan_blocks)
     m.scan_layers = False
+    # every attention's projections from one input (q, k, v; the flow's memory k, v) as one
+    # matmul over their kernels side by side (same parameter layout, same numbers to the
+    # matmul's rounding: posa_jax.models.vit.fused_dense)
+    m.fused_qkv = False
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)
     m.clip_vision = vit_config("clip", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64,

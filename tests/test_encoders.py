@@ -116,19 +116,30 @@ def test_attention_impl_xla_matches_default():
 
 
 def test_padded_attention_matches_unpadded():
-    """The fallback for shapes cuDNN refuses (odd ViT lengths): zero-padding to a multiple of 64
-    with the padded keys masked gives the unpadded attention (bidirectional: values and
-    gradients; causal, as in the text tower: values)."""
+    """The fallback for shapes cuDNN refuses (odd ViT lengths, the flow's 30 queries over 135
+    memory tokens): zero-padding the queries and the keys to a multiple of 2 or 64 with the
+    padded keys masked gives the unpadded attention (self and cross: values and gradients;
+    causal, as in the text tower: values)."""
     rng = np.random.default_rng(0)
-    q, k, v = (jnp.asarray(rng.normal(size=(2, 13, 3, 8)), jnp.float32) for _ in range(3))
-    for causal in (False, True):
-        ref = jax.nn.dot_product_attention(q, k, v, is_causal=causal)
-        out = vit_lib._padded_attention(q, k, v, causal, None)
-        assert out.shape == ref.shape
-        np.testing.assert_allclose(out, ref, atol=1e-5)
-    g_ref = jax.grad(lambda a: jax.nn.dot_product_attention(a, k, v).sum())(q)
-    g = jax.grad(lambda a: vit_lib._padded_attention(a, k, v, False, None).sum())(q)
-    np.testing.assert_allclose(g, g_ref, atol=1e-5)
+    draw = lambda n: jnp.asarray(rng.normal(size=(2, n, 3, 8)), jnp.float32)  # noqa: E731
+    q, k, v = draw(13), draw(13), draw(13)
+    kc, vc = draw(27), draw(27)     # cross-attention: 13 queries over 27 keys
+    for multiple in vit_lib.PAD_MULTIPLES:
+        pad = lambda *a, causal=False: vit_lib._padded_attention(  # noqa: E731
+            *a, causal, None, multiple)
+        for causal in (False, True):
+            ref = jax.nn.dot_product_attention(q, k, v, is_causal=causal)
+            out = pad(q, k, v, causal=causal)
+            assert out.shape == ref.shape
+            np.testing.assert_allclose(out, ref, atol=1e-5)
+        ref = jax.nn.dot_product_attention(q, kc, vc)
+        np.testing.assert_allclose(pad(q, kc, vc), ref, atol=1e-5)
+        g_ref = jax.grad(lambda *a: jax.nn.dot_product_attention(*a).sum(), (0, 1, 2))(q, kc, vc)
+        g = jax.grad(lambda *a: pad(*a).sum(), (0, 1, 2))(q, kc, vc)
+        for a, b in zip(g, g_ref):
+            np.testing.assert_allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="causal attention needs as many queries"):
+        vit_lib._padded_attention(q, kc, vc, True, None)
     np.testing.assert_allclose(vit_lib.attend(q, k, v, False, None),
                                jax.nn.dot_product_attention(q, k, v), atol=0)
 

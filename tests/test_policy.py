@@ -530,6 +530,36 @@ def test_scanned_layers_keep_the_parameter_tree(tiny):
     assert jax.tree.leaves(shapes[0]) == jax.tree.leaves(shapes[1])
 
 
+def test_fused_qkv_gives_the_same_loss_and_gradients(tiny):
+    """``model.fused_qkv``: every attention's projections from one input as one matmul (the
+    ViTs' and the text's q, k, v; the flow's self-attention q, k, v and memory k, v). The
+    parameter tree is the one the separate layers make, and on the same parameters the loss and
+    its gradients (every leaf, the q/k/v kernels included) agree to float rounding; the
+    policy's sampler gives the same chunk (the memory cache path too)."""
+    config, model, params, batch = tiny
+    fused_cfg = config.copy_and_resolve_references()
+    fused_cfg.model.fused_qkv = True
+    tok = ByteTokenizer(fused_cfg.model.text.context_length)
+    fused = P.build_policy(fused_cfg, tok(fused_cfg.model.end_query)[0])
+    shapes = jax.eval_shape(lambda: P.init_params(fused, jax.random.key(0)))
+    assert jax.tree.structure(shapes) == jax.tree.structure(params)
+    # the fused path really runs: its program has fewer matmuls
+    count = lambda m: str(jax.make_jaxpr(  # noqa: E731
+        lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])(params)).count("dot_general")
+    assert count(fused) < count(model)
+    loss = lambda m: jax.jit(lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])  # noqa
+    np.testing.assert_allclose(float(loss(fused)(params)), float(loss(model)(params)), rtol=1e-5)
+    g_ref, g = grads_of(model, params, batch), grads_of(fused, params, batch)
+    scale = tree_abs_max(g_ref)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, atol=1e-5 * scale, err_msg=jax.tree_util.keystr(path))
+    obs = {k: batch[k] for k in P.OBS_KEYS if k in batch}
+    for cache in (True, False):
+        chunks = [P.sample_actions(m, params, obs, jax.random.key(2), cache_memory=cache)
+                  for m in (model, fused)]
+        np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
+
+
 def test_validation_compiles_once_for_every_batch(tiny):
     """``train.make_val_loss``: batch i's fixed key is traced, so the batches of a validation
     share one program (a static index compiled once per batch); the key still follows i."""

@@ -207,6 +207,9 @@ def test_bad_inputs(tmp_path, data_dir):
     # the layers scanned or not: the same parameters, so the same workdir resumes
     cfg.model.scan_layers = not cfg.model.scan_layers
     ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
+    # and the projections fused or not
+    cfg.model.fused_qkv = not cfg.model.fused_qkv
+    ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     # so does another attention kernel (how the same attention is computed)
     cfg.model.clip_vision.attention_impl = cfg.model.flow.attention_impl = "cudnn"
     ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})

@@ -37,7 +37,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import attend, scan_blocks
+from posa_jax.models.vit import attend, fused_dense, scan_blocks
 
 
 def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
@@ -55,11 +55,14 @@ class Attention(nn.Module):
     one. ``attention_impl`` 'cudnn' runs the fused kernel (``posa_jax.models.vit.attend``)
     wherever the weights are not asked for; 'xla' (or None) the einsums below. (Through
     ``attend``, XLA's attention gives the same numbers on the CPU, bit for bit, but there the
-    flow's forward writes 9% more bytes: ``experiments/results/hlo_traffic_cpu_sim_grasp*``.)"""
+    flow's forward writes 9% more bytes: ``experiments/results/hlo_traffic_cpu_sim_grasp*``.)
+    ``fused``: the projections from one input as one matmul (self-attention's q, k, v; the
+    memory's k, v: ``vit.fused_dense``)."""
 
     num_heads: int
     dtype: Any = jnp.float32
     attention_impl: str | None = None
+    fused: bool = False
 
     @nn.compact
     def __call__(self, x, kv, mask=None, return_weights: bool = False, cached=None,
@@ -68,14 +71,18 @@ class Attention(nn.Module):
         ``kv_only`` the call returns kv's (keys, values) and nothing else."""
         d = kv.shape[-1]
         hd = d // self.num_heads
-        dense = lambda name: nn.DenseGeneral((self.num_heads, hd), dtype=self.dtype, name=name)
-        k, v = dense("key")(kv), dense("value")(kv)
-        if kv_only:
-            return k, v
+        project = lambda names, y: fused_dense(self, names, y, (self.num_heads, hd),  # noqa
+                                               self.dtype, self.fused)
+        if kv is x and not kv_only:  # self-attention: q, k, v from one input
+            q, k, v = project(("query", "key", "value"), x)
+        else:
+            k, v = project(("key", "value"), kv)
+            if kv_only:
+                return k, v
+            q = project(("query",), x)[0]
         if cached is not None:
             k = jnp.concatenate([k, cached[0].astype(k.dtype)], axis=1)
             v = jnp.concatenate([v, cached[1].astype(v.dtype)], axis=1)
-        q = dense("query")(x)
         if self.attention_impl not in (None, "xla") and not return_weights:
             o = attend(q, k, v, mask is not None, self.attention_impl)
             return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o), None
@@ -102,13 +109,15 @@ class DecoderBlock(nn.Module):
     sow_cross: bool = False
     dtype: Any = jnp.float32
     attention_impl: str | None = None
+    fused_qkv: bool = False
 
     @nn.compact
     def __call__(self, x, mem, deterministic: bool = True, cached=None,
                  memory_only: bool = False, cond=None):
         """``memory_only``: the cross-attention (keys, values) of ``mem`` (x unused); else the
         block's output, with ``cached`` memory keys/values appended after ``mem``'s own."""
-        cross = Attention(self.num_heads, self.dtype, self.attention_impl, name="cross_attn")
+        cross = Attention(self.num_heads, self.dtype, self.attention_impl, self.fused_qkv,
+                          name="cross_attn")
         if memory_only:
             return cross(mem, mem, kv_only=True)
         t = x.shape[1]
@@ -131,8 +140,8 @@ class DecoderBlock(nn.Module):
             return ln(name)(y) * (1.0 + scale) + shift
 
         h = norm("ln1", 0, x)
-        h, _ = Attention(self.num_heads, self.dtype, self.attention_impl, name="self_attn")(
-            h, h, mask)
+        h, _ = Attention(self.num_heads, self.dtype, self.attention_impl, self.fused_qkv,
+                         name="self_attn")(h, h, mask)
         x = x + mod[0][2] * drop(h)
         # the weights only where they are collected (apply(..., mutable="intermediates")):
         # elsewhere this attention may run a fused kernel too
@@ -166,13 +175,15 @@ class FlowTransformer(nn.Module):
     global_tokens: int = 0    # the last this-many observation tokens (state, keypoints, oracle)
     scan: bool = False        # all blocks but the last as one lax.scan (vit.scan_blocks)
     attention_impl: str | None = None   # 'cudnn': the fused kernel (Attention)
+    fused_qkv: bool = False   # the attentions' projections from one input as one matmul
     dtype: Any = jnp.float32
 
     def _block(self, i: int, **kw) -> DecoderBlock:
         kw.setdefault("name", f"block{i}")
         return DecoderBlock(self.num_heads, self.mlp_ratio, self.dropout, self.causal,
                             sow_cross=(i == self.depth - 1), dtype=self.dtype,
-                            attention_impl=self.attention_impl, **kw)
+                            attention_impl=self.attention_impl, fused_qkv=self.fused_qkv,
+                            **kw)
 
     @nn.compact
     def __call__(self, x_tau: jnp.ndarray | None, tau: jnp.ndarray | None, obs_tokens,

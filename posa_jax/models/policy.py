@@ -202,11 +202,11 @@ class PosAPolicy(nn.Module):
 
     def setup(self):
         m, lo = self.config.model, self.config.loss
-        scan = m.scan_layers
-        self.text = TextEncoder(**m.text, scan=scan, dtype=self.dtype)
-        self.clip_vision = ViT(**m.clip_vision, scan=scan, dtype=self.dtype)
+        scan, fused = m.scan_layers, bool(m.get("fused_qkv", False))
+        self.text = TextEncoder(**m.text, scan=scan, fused_qkv=fused, dtype=self.dtype)
+        self.clip_vision = ViT(**m.clip_vision, scan=scan, fused_qkv=fused, dtype=self.dtype)
         if m.vision_backbone == "dino":
-            self.dino = ViT(**m.dino, scan=scan, dtype=self.dtype)
+            self.dino = ViT(**m.dino, scan=scan, fused_qkv=fused, dtype=self.dtype)
         self.num_queries = 2 if lo.use_end_branch else 1
         self.anchor_head = AnchorHead(m.anchor.dim, m.anchor.num_heads, self.num_queries,
                                       m.anchor.bias_init, dtype=self.dtype)
@@ -220,7 +220,8 @@ class PosAPolicy(nn.Module):
         global_tokens = (1 + int(m.state_token) + q_c * int(m.keypoints) + int(m.oracle)
                          + int(m.grasp_head))  # all but the visual ones
         self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk, dtype=self.dtype,
-                                    global_tokens=global_tokens, scan=scan, **m.flow)
+                                    global_tokens=global_tokens, scan=scan, fused_qkv=fused,
+                                    **m.flow)
         if m.keypoints:
             self.keypoint_proj = nn.Dense(w, dtype=self.dtype)
             self.keypoint_embed = self.param("keypoint_embed", nn.initializers.normal(0.02),

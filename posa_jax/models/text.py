@@ -70,6 +70,7 @@ class TextEncoder(nn.Module):
     mlp_act: str = "quick_gelu"
     attention_impl: str | None = None
     scan: bool = False        # the blocks as one lax.scan (posa_jax.models.vit.scan_blocks)
+    fused_qkv: bool = False   # each block's q, k, v as one matmul (vit.fused_dense)
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -89,7 +90,7 @@ class TextEncoder(nn.Module):
         x = x + pos[:length].astype(dtype)[None]
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, self.mlp_act,  # noqa: E731
                                    self.layer_norm_eps, None, True, self.attention_impl, dtype,
-                                   **kw)
+                                   self.fused_qkv, **kw)
         x = run_blocks(self, block, self.depth, x, self.scan)
         x = nn.LayerNorm(self.layer_norm_eps, dtype=dtype, name="final_norm")(x)
 

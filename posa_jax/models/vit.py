@@ -28,9 +28,9 @@ mapping are the same either way; the numbers match the unrolled loop to float ro
 Attention goes through ``jax.nn.dot_product_attention``; ``attention_impl`` (None = XLA, or
 'cudnn') picks the kernel without touching the parameters. cuDNN's fused kernel does not take
 every shape (its training path refuses the odd lengths of a ViT, 197 or 257 tokens, on the
-H100's jax 0.11): ``attend`` then retries with the sequence zero-padded to a multiple of 64
-and the padding masked out of the keys, and if cuDNN refuses that too, runs XLA's attention,
-with a warning naming the shape either way.
+H100's jax 0.11): ``attend`` then retries with the queries and the keys each zero-padded to
+an even length, then to a multiple of 64, the padding masked out of the keys, and if cuDNN
+refuses all of them, runs XLA's attention, with a warning naming the shape either way.
 """
 
 from __future__ import annotations
@@ -107,36 +107,48 @@ def resize_pos_embedding(pos: jax.Array, src_grid: tuple[int, int],
 
 
 def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 64):
-    """Attention over [B, N, H, Dh] with N zero-padded up to a multiple of ``multiple``; the
-    padded keys are masked (``key_value_seq_lengths``), the padded queries dropped."""
-    b, n = q.shape[:2]
-    pad = -n % multiple
-    widths = ((0, 0), (0, pad), (0, 0), (0, 0))
-    q, k, v = (jnp.pad(t, widths) for t in (q, k, v))
-    lengths = jnp.full((b,), n, jnp.int32)
-    o = jax.nn.dot_product_attention(q, k, v, is_causal=causal, key_value_seq_lengths=lengths,
-                                     implementation=impl)
-    return o[:, :n]
+    """Attention of q [B, T, H, Dh] over k, v [B, S, H, Dh] with T and S each zero-padded up
+    to a multiple of ``multiple``; the padded keys are masked (``key_value_seq_lengths`` = S),
+    the padded queries dropped. ``causal`` needs T == S (self-attention)."""
+    b, t = q.shape[:2]
+    s = k.shape[1]
+    if causal and t != s:
+        raise ValueError(f"causal attention needs as many queries as keys, got {t} and {s}")
+    pad = lambda x, n: jnp.pad(x, ((0, 0), (0, -n % multiple), (0, 0), (0, 0)))  # noqa: E731
+    lengths = jnp.full((b,), s, jnp.int32)
+    o = jax.nn.dot_product_attention(pad(q, t), pad(k, s), pad(v, s), is_causal=causal,
+                                     key_value_seq_lengths=lengths, implementation=impl)
+    return o[:, :t]
+
+
+# the paddings ``attend`` tries, in order, for shapes cuDNN refuses: on the H100's jax 0.11
+# its training path refuses odd lengths (145, 65, 77, 135 and 197 tokens), so one token of
+# padding should serve; 64 is the tile every version takes
+PAD_MULTIPLES = (2, 64)
 
 
 def attend(q, k, v, causal: bool, impl: str | None):
-    """Multi-head attention [B, N, H, Dh] x3 -> [B, N, H, Dh] with kernel ``impl`` (None: XLA).
-    For 'cudnn', shapes cuDNN refuses go to the padded variant, then to XLA (see module doc)."""
+    """Multi-head attention q [B, T, H, Dh], k, v [B, S, H, Dh] -> [B, T, H, Dh] with kernel
+    ``impl`` (None: XLA). For 'cudnn', shapes cuDNN refuses go to the padded variant (each
+    multiple of ``PAD_MULTIPLES`` in turn), then to XLA (see module doc)."""
     try:
         return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
     except NotImplementedError as err:
         if impl != "cudnn":
             raise
-        first = err
-    try:
-        o = _padded_attention(q, k, v, causal, impl)
-        _warn_once(f"cuDNN attention refused {q.shape} ({first}); using it on the sequence "
-                   f"padded to a multiple of 64")
+        errors = [f"unpadded: {err}"]
+    for multiple in PAD_MULTIPLES:
+        try:
+            o = _padded_attention(q, k, v, causal, impl, multiple)
+        except NotImplementedError as err:
+            errors.append(f"padded to a multiple of {multiple}: {err}")
+            continue
+        _warn_once(f"cuDNN attention refused q {q.shape}, kv {k.shape[1]} tokens "
+                   f"({'; '.join(errors)}); using it padded to a multiple of {multiple}")
         return o
-    except NotImplementedError as err:
-        _warn_once(f"cuDNN attention refused {q.shape} ({first}) and its padded variant "
-                   f"({err}); using XLA's attention")
-        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=None)
+    _warn_once(f"cuDNN attention refused q {q.shape}, kv {k.shape[1]} tokens "
+               f"({'; '.join(errors)}); using XLA's attention")
+    return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=None)
 
 
 _WARNED: set[str] = set()
@@ -188,13 +200,33 @@ def run_blocks(parent: nn.Module, make_block, depth: int, x: jax.Array, scan: bo
     return x
 
 
+def fused_dense(module: nn.Module, names: Sequence[str], x: jax.Array, features, dtype,
+                fused: bool) -> list[jax.Array]:
+    """``x`` through the biased ``nn.DenseGeneral(features)`` layers ``names`` of ``module``:
+    [..., D] -> one [..., *features] per name. ``fused`` (and not while ``module``
+    initialises): as one matmul over their kernels laid side by side along the first feature
+    axis, with the parameters as the separate layers keep them (checkpoints and the Hugging
+    Face mapping hold); the same numbers up to the matmul's rounding."""
+    if not fused or len(names) < 2 or module.is_initializing():
+        layer = nn.Dense if isinstance(features, int) else nn.DenseGeneral
+        return [layer(features, dtype=dtype, name=n)(x) for n in names]
+    params = module.variables["params"]
+    kernel = jnp.concatenate([params[n]["kernel"] for n in names], axis=1)
+    bias = jnp.concatenate([params[n]["bias"] for n in names], axis=0)
+    x, kernel, bias = (t.astype(dtype) for t in (x, kernel, bias))
+    y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ()))) + bias
+    return jnp.split(y, len(names), axis=x.ndim - 1)
+
+
 class Attention(nn.Module):
-    """Multi-head self-attention with biased q/k/v/out projections. [B, N, D] -> [B, N, D]."""
+    """Multi-head self-attention with biased q/k/v/out projections. [B, N, D] -> [B, N, D].
+    ``fused_qkv``: q, k and v as one matmul (``fused_dense``)."""
 
     num_heads: int
     causal: bool = False
     attention_impl: str | None = None
     dtype: Any = jnp.float32
+    fused_qkv: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -202,9 +234,8 @@ class Attention(nn.Module):
         if d % self.num_heads:
             raise ValueError(f"width {d} is not a multiple of num_heads {self.num_heads}")
         heads = lambda t: t.reshape(b, n, self.num_heads, d // self.num_heads)  # noqa: E731
-        q = heads(nn.Dense(d, dtype=self.dtype, name="q")(x))
-        k = heads(nn.Dense(d, dtype=self.dtype, name="k")(x))
-        v = heads(nn.Dense(d, dtype=self.dtype, name="v")(x))
+        q, k, v = (heads(t) for t in fused_dense(self, ("q", "k", "v"), x, d, self.dtype,
+                                                 self.fused_qkv))
         o = attend(q, k, v, self.causal, self.attention_impl)
         return nn.Dense(d, dtype=self.dtype, name="out")(o.reshape(b, n, d))
 
@@ -236,13 +267,14 @@ class Block(nn.Module):
     causal: bool = False
     attention_impl: str | None = None
     dtype: Any = jnp.float32
+    fused_qkv: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
         norm = lambda name: nn.LayerNorm(self.layer_norm_eps, dtype=self.dtype, name=name)  # noqa
         h = Attention(self.num_heads, self.causal, self.attention_impl, self.dtype,
-                      name="attn")(norm("norm1")(x))
+                      self.fused_qkv, name="attn")(norm("norm1")(x))
         if self.layer_scale_init is not None:
             h = LayerScale(self.layer_scale_init, self.dtype, name="ls1")(h)
         x = x + h
@@ -283,6 +315,7 @@ class ViT(nn.Module):
     mlp_act: str = ""
     attention_impl: str | None = None
     scan: bool = False        # the blocks as one lax.scan (scan_blocks)
+    fused_qkv: bool = False   # each block's q, k, v as one matmul (fused_dense)
     dtype: Any = jnp.float32
 
     def _check(self, images: jax.Array) -> tuple[int, int]:
@@ -323,7 +356,7 @@ class ViT(nn.Module):
 
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, act, eps,  # noqa: E731
                                    None if clip else self.layer_scale_init, False,
-                                   self.attention_impl, dtype, **kw)
+                                   self.attention_impl, dtype, self.fused_qkv, **kw)
         x = run_blocks(self, block, self.depth, x, self.scan)
 
         final_norm = nn.LayerNorm(eps, dtype=dtype, name="final_norm")
