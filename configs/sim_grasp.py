@@ -30,6 +30,9 @@ def get_config():
     m.clip_vision = vit_config("clip", 96, 8, width=128, depth=4, num_heads=4, mlp_dim=512,
                                embed_dim=128)
     m.dino = vit_config("dinov2", 96, 12, width=128, depth=4, num_heads=4, mlp_dim=512)
+    # cuDNN's fused attention in the two ViTs on a GPU (XLA's elsewhere): the loop at batch
+    # 512 ran at 13,466 samples/s with it on an H100 (experiments/results/gpu/step_h100_6e74ab6)
+    m.clip_vision.attention_impl = m.dino.attention_impl = "auto"
     m.anchor.dim = 128
     m.anchor.num_heads = 4
     m.flow.width = 256

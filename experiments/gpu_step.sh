@@ -15,14 +15,16 @@
 #      the loops, where the loop's shortfall goes, DISPATCH steps per dispatch;
 #   G. A's cold start once more with XLA's Triton GEMMs off (cuBLAS): at 5dd1b13 they halved
 #      the step's compile (59.0 -> 29.6 s at 512) for 7% less rate.
+#   H. G with cuBLAS's algorithm autotuning off too (--xla_gpu_autotune_level=0: cuBLAS's own
+#      heuristic picks), then I. D's first variant under the same two flags: the rate it costs.
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh          # A D F
 #   source scripts/device_env.sh && OUT=/tmp/out STAGES="E B" bash experiments/gpu_step.sh
 #
-# Variables: OUT, STAGES (default "A D F"), VARIANTS (D's), CONFIG (default configs/sim_grasp.py),
-# EXTRA (more --config.<key>=<value> overrides for A, B, D, F and G), TA, TB, TD,
-# TE, TF, TG (each stage's time limit in seconds), DISPATCH (default 8). Every stage writes its
-# JSON and log under OUT as it goes.
+# Variables: OUT, STAGES (default "A D F"), VARIANTS (D's; I runs the first), CONFIG (default
+# configs/sim_grasp.py), EXTRA (more --config.<key>=<value> overrides for A, B, D, F, G, H and
+# I), TA, TB, TD, TE, TF, TG, TH, TI (each stage's time limit in seconds), DISPATCH (default
+# 8). Every stage writes its JSON and log under OUT as it goes.
 set -uo pipefail
 : "${OUT:?set OUT}"
 cd "$(dirname "$0")/.."
@@ -58,4 +60,13 @@ want B && JAX_COMPILATION_CACHE_DIR=$CACHE stage B_train "${TB:-300}" \
 want G && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false" \
   stage G_startup_cublas "${TG:-150}" python -m experiments.bench_startup --config "$CFG" \
   $ARGS --runs 1 --out "$OUT/bench_startup_cublas.json"
+NOTUNE="--xla_gpu_enable_triton_gemm=false --xla_gpu_autotune_level=0"
+V=${VARIANTS:-flat}; FIRST=${V%%,*}
+want H && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$NOTUNE" \
+  stage H_startup_untuned "${TH:-150}" python -m experiments.bench_startup --config "$CFG" \
+  $ARGS --runs 1 --out "$OUT/bench_startup_untuned.json"
+want I && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$NOTUNE" \
+  stage I_step_512_untuned "${TI:-150}" python -m experiments.bench_step --config "$CFG" \
+  $ARGS --variants "$FIRST" --batches 512 --seconds 3 --profile_calls 4 \
+  --out "$OUT/bench_step_512_untuned.json"
 true

@@ -113,6 +113,13 @@ def test_attention_impl_xla_matches_default():
     a = tiny_vit("dinov2").apply(params, x)["patch_tokens"]
     b = tiny_vit("dinov2", attention_impl="xla").apply(params, x)["patch_tokens"]
     np.testing.assert_allclose(a, b, atol=1e-6)
+    # 'auto' is cuDNN's kernel only on a GPU in 16-bit: XLA's here, the same numbers
+    c = tiny_vit("dinov2", attention_impl="auto").apply(params, x)["patch_tokens"]
+    np.testing.assert_array_equal(b, c)
+    assert vit_lib.resolve_impl("auto", jnp.bfloat16) == (
+        "cudnn" if jax.default_backend() == "gpu" else "xla")
+    assert vit_lib.resolve_impl("auto", jnp.float32) == "xla"
+    assert vit_lib.resolve_impl("cudnn", jnp.float32) == "cudnn"
 
 
 def test_padded_attention_matches_unpadded():

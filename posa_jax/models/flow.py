@@ -37,7 +37,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import attend, fused_dense, scan_blocks
+from posa_jax.models.vit import attend, fused_dense, resolve_impl, scan_blocks
 
 
 def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
@@ -83,7 +83,7 @@ class Attention(nn.Module):
         if cached is not None:
             k = jnp.concatenate([k, cached[0].astype(k.dtype)], axis=1)
             v = jnp.concatenate([v, cached[1].astype(v.dtype)], axis=1)
-        if self.attention_impl not in (None, "xla") and not return_weights:
+        if resolve_impl(self.attention_impl, q.dtype) not in (None, "xla") and not return_weights:
             o = attend(q, k, v, mask is not None, self.attention_impl)
             return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o), None
         logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32)

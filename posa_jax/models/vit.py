@@ -25,8 +25,9 @@ leading axis (``scan_blocks``), so the compiler sees one block instead of ``dept
 parameters keep their per-block layout (``block_0`` ...), so checkpoints and the Hugging Face
 mapping are the same either way; the numbers match the unrolled loop to float rounding.
 
-Attention goes through ``jax.nn.dot_product_attention``; ``attention_impl`` (None = XLA, or
-'cudnn') picks the kernel without touching the parameters. cuDNN's fused kernel does not take
+Attention goes through ``jax.nn.dot_product_attention``; ``attention_impl`` (None = XLA,
+'cudnn', or 'auto': cuDNN's on a GPU in 16-bit, else XLA's) picks the kernel without
+touching the parameters. cuDNN's fused kernel does not take
 every shape (its training path refuses the odd lengths of a ViT, 197 or 257 tokens, on the
 H100's jax 0.11): ``attend`` then retries with the queries and the keys each zero-padded to
 an even length, then to a multiple of 64, the padding masked out of the keys, and if cuDNN
@@ -127,10 +128,21 @@ def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 6
 PAD_MULTIPLES = (2, 64)
 
 
+def resolve_impl(impl: str | None, dtype) -> str | None:
+    """``attention_impl`` -> the kernel asked of ``jax.nn.dot_product_attention``: 'auto' is
+    'cudnn' where it can run (a GPU, 16-bit inputs), else 'xla'; any other value as it is."""
+    if impl != "auto":
+        return impl
+    half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+    return "cudnn" if half and jax.default_backend() == "gpu" else "xla"
+
+
 def attend(q, k, v, causal: bool, impl: str | None):
     """Multi-head attention q [B, T, H, Dh], k, v [B, S, H, Dh] -> [B, T, H, Dh] with kernel
     ``impl`` (None: XLA). For 'cudnn', shapes cuDNN refuses go to the padded variant (each
-    multiple of ``PAD_MULTIPLES`` in turn), then to XLA (see module doc)."""
+    multiple of ``PAD_MULTIPLES`` in turn), then to XLA (see module doc). 'auto': 'cudnn'
+    on a GPU for bfloat16 or float16 inputs, else XLA's."""
+    impl = resolve_impl(impl, q.dtype)
     try:
         return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
     except NotImplementedError as err:
