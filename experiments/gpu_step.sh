@@ -16,7 +16,8 @@
 #   G. A's cold start once more with XLA's Triton GEMMs off (cuBLAS): at 5dd1b13 they halved
 #      the step's compile (59.0 -> 29.6 s at 512) for 7% less rate.
 #   H. G with cuBLAS's algorithm autotuning off too (--xla_gpu_autotune_level=0: cuBLAS's own
-#      heuristic picks), then I. D's first variant under the same two flags: the rate it costs.
+#      heuristic picks), then I. D's first variant under the same two flags: the rate it costs
+#      (UNTUNED_FLAGS replaces the two).
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_step.sh          # A D F
 #   source scripts/device_env.sh && OUT=/tmp/out STAGES="E B" bash experiments/gpu_step.sh
@@ -60,7 +61,7 @@ want B && JAX_COMPILATION_CACHE_DIR=$CACHE stage B_train "${TB:-300}" \
 want G && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false" \
   stage G_startup_cublas "${TG:-150}" python -m experiments.bench_startup --config "$CFG" \
   $ARGS --runs 1 --out "$OUT/bench_startup_cublas.json"
-NOTUNE="--xla_gpu_enable_triton_gemm=false --xla_gpu_autotune_level=0"
+NOTUNE=${UNTUNED_FLAGS:-"--xla_gpu_enable_triton_gemm=false --xla_gpu_autotune_level=0"}
 V=${VARIANTS:-flat}; FIRST=${V%%,*}
 want H && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$NOTUNE" \
   stage H_startup_untuned "${TH:-150}" python -m experiments.bench_startup --config "$CFG" \

@@ -560,6 +560,21 @@ def test_fused_qkv_gives_the_same_loss_and_gradients(tiny):
         np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
 
 
+def test_the_end_query_is_encoded_from_its_tokens_up_to_eos(tiny):
+    """``f_e`` comes from the end-effector query's ids up to its first EOS: the causal text
+    tower pooled at the EOS gives the embedding of the query padded to the whole context."""
+    config, model, params, _ = tiny
+    eos = config.model.text.eos_token_id
+    padded = tuple(int(t) for t in model.end_query_tokens)
+    short = P.end_query_prefix(padded, eos)
+    assert short[-1] == eos and len(short) < len(padded) == config.model.text.context_length
+    assert P.end_query_prefix((5, 6, 7), eos) == (5, 6, 7)    # no EOS: kept whole
+    embed = lambda ids: model.apply(  # noqa: E731
+        {"params": params}, jnp.asarray(ids, jnp.int32)[None],
+        method=lambda m, t: m.text(t)["embed"][0])
+    np.testing.assert_allclose(embed(short), embed(padded), rtol=1e-5, atol=1e-6)
+
+
 def test_validation_compiles_once_for_every_batch(tiny):
     """``train.make_val_loss``: batch i's fixed key is traced, so the batches of a validation
     share one program (a static index compiled once per batch); the key still follows i."""

@@ -255,7 +255,9 @@ class PosAPolicy(nn.Module):
         f_i = self.clip_vision(normalize_images(flat, CLIP_MEAN, CLIP_STD))["patch_tokens"]
         f_i = f_i.reshape(b, c, *f_i.shape[1:])
         f_x = self.text(tokens)["embed"]
-        f_e = self.text(jnp.asarray(self.end_query_tokens, jnp.int32)[None])["embed"][0]
+        f_e = self.text(jnp.asarray(end_query_prefix(self.end_query_tokens,
+                                                     m.text.eos_token_id), jnp.int32)[None])
+        f_e = f_e["embed"][0]
         queries = f_x[:, None] if self.num_queries == 1 else jnp.stack(
             [f_x, jnp.broadcast_to(f_e, f_x.shape)], axis=1)
         logits = self.anchor_head(queries, f_i)
@@ -572,6 +574,14 @@ def validate_inputs(config, arrays: dict, keys) -> None:
                              f"{', '.join(map(str, want))}] (from config.model)")
         if kind == "uint8" and x.dtype != jnp.uint8:
             raise ValueError(f"input {key!r} must be uint8 pixels in [0, 255], got {x.dtype}")
+
+
+def end_query_prefix(tokens, eos_token_id: int) -> tuple[int, ...]:
+    """The end-effector query's ids up to its first EOS, the padding after it dropped: the text
+    tower is causal and pools at the first EOS, so the embedding is the padded query's, from a
+    pass over a few tokens instead of the whole context (77 in CLIP's)."""
+    tokens = tuple(int(t) for t in tokens)
+    return tokens[:tokens.index(eos_token_id) + 1] if eos_token_id in tokens else tokens
 
 
 def build_policy(config, end_query_tokens) -> PosAPolicy:
