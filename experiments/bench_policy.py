@@ -34,6 +34,7 @@ from posa_jax.training import make_optimizer, make_train_step  # noqa: E402
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12}  # dense bf16 tensor-core peak, SXM
 START = time.perf_counter()
+END_QUERY_IDS = [49406, 320, 49407]  # a 3-token end-effector query in CLIP ids (BOS, one, EOS)
 
 
 def log(msg):
@@ -224,15 +225,15 @@ def main():
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
     impl = "xla" if args.quick else args.attention
-    fused = [m for m in args.attention_modules.split(",") if m]
-    if set(fused) - set(ATTENTION_MODULES):
+    cudnn_modules = [m for m in args.attention_modules.split(",") if m]
+    if set(cudnn_modules) - set(ATTENTION_MODULES):
         raise SystemExit(f"--attention_modules={args.attention_modules}: valid names are "
                          f"{', '.join(ATTENTION_MODULES)}")
-    for name in fused:
+    for name in cudnn_modules:
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
-               attention_modules=fused,
+               attention_modules=cudnn_modules,
                batch_images_per_sample=2)
     print(json.dumps(res), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
@@ -250,7 +251,7 @@ def main():
         print(json.dumps(res["encoders"]), flush=True)
         save()
 
-    model = P.build_policy(config, [49406, 320, 49407])
+    model = P.build_policy(config, END_QUERY_IDS)
     params = host_params(lambda r: P.init_params(model, r), jax.random.key(0))
     res["params"] = int(sum(x.size for x in jax.tree.leaves(params)))
     log(f"paper policy: {res['params']:,} parameters drawn")
@@ -261,7 +262,7 @@ def main():
         if fused:  # the same parameters through one matmul per attention's projections
             cfg = config.copy_and_resolve_references()
             cfg.model.fused_qkv = True
-            mdl = P.build_policy(cfg, [49406, 320, 49407])
+            mdl = P.build_policy(cfg, END_QUERY_IDS)
         call = jax.jit(lambda p, o, r: P.sample_actions(mdl, p, o, r, unroll=unroll,
                                                         cache_memory=cache))
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
