@@ -218,7 +218,8 @@ def main():
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
-                    "train, call1_qkv, call1_unrolled, call1_nocache, call32, train_rest (default: all, in "
+                    "train, call1_qkv, call1_unrolled, call1_nocache, call1_nostep, call32, train_rest "
+                    "(default: all, in "
                     "that order)")
     args = ap.parse_args()
     repeats = 5 if args.quick else args.repeats
@@ -257,20 +258,21 @@ def main():
     log(f"paper policy: {res['params']:,} parameters drawn")
     res["policy_call"], res["train_step"] = {}, {}
 
-    def policy_call(b: int, unroll: bool, cache: bool = True, fused: bool = False):
+    def policy_call(b: int, unroll: bool, cache: bool = True, fused: bool = False,
+                    steps: bool = True):
         mdl = model
         if fused:  # the same parameters through one matmul per attention's projections
             cfg = config.copy_and_resolve_references()
             cfg.model.fused_qkv = True
             mdl = P.build_policy(cfg, END_QUERY_IDS)
         call = jax.jit(lambda p, o, r: P.sample_actions(mdl, p, o, r, unroll=unroll,
-                                                        cache_memory=cache))
+                                                        cache_memory=cache, cache_steps=steps))
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
                if k in P.OBS_KEYS}
         lowered = call.lower(params, obs, jax.random.key(1))
         compiled = lowered.compile()
         name = (f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
-                + ("_qkv" if fused else ""))
+                + ("_qkv" if fused else "") + ("" if steps or not cache else "_nostep"))
         log(f"policy call {name}: compiled")
         # timed through the jit, as a caller calls it: on an H100 the AOT object's own calls
         # ran at 60 ms against a 27 ms train step (results/gpu/step_h100_78cf1bf)
@@ -283,7 +285,7 @@ def main():
         res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
                                         aot_object_median_ms=1e3 * aot_med,
                                         flow_steps=config.loss.flow_steps, unrolled=unroll,
-                                        memory_cache=cache,
+                                        memory_cache=cache, step_cache=cache and steps,
                                         program=program_stats(lowered, compiled, med),
                                         profile=profile)
         if "kernel_ms_per_call" in profile:
@@ -317,9 +319,24 @@ def main():
             ts.append(time.perf_counter() - t0)
         med = float(np.median(ts))
         prog = program_stats(lowered, compiled, med)
+        holder = [state]
+
+        def one_step():  # the donated state carried from call to call
+            holder[0], m = step(holder[0], batch)
+            return m["loss"]
+
+        # where the step's time goes, by kernel class and model scope
+        profile = profile_calls(one_step, calls=3, op_names=op_names(compiled.as_text()))
         entry = dict(step_ms=1e3 * med, samples_per_s=b / med, images_per_s=2 * b / med,
                      flops_per_step=prog["flops"], compiled_flops=prog["compiled_flops"],
-                     peak_bytes=peak_bytes(), kernels=prog["kernels"])
+                     peak_bytes=peak_bytes(), kernels=prog["kernels"], profile=profile)
+        if "kernel_ms_per_call" in profile:
+            log(f"train step batch {b}: {profile['kernels_per_call']:.0f} kernels, "
+                f"{profile['kernel_ms_per_call']:.1f} ms of kernels in "
+                f"{profile['wall_ms_per_call']:.1f} ms; by class "
+                + ", ".join(f"{t['class']} {t['ms_per_call']:.1f}" for t in profile["by_class"])
+                + "; by scope " + ", ".join(f"{t['scope']} {t['ms_per_call']:.1f}"
+                                            for t in profile.get("by_scope", [])[:12]))
         if kind and prog["flops"]:
             entry["mfu"] = prog["flops"] / med / PEAK_BF16[kind]
         res["train_step"][f"batch{b}"] = entry
@@ -333,6 +350,7 @@ def main():
             ("call1_qkv", lambda: policy_call(1, False, fused=True)),
             ("call1_unrolled", lambda: policy_call(1, True)),
             ("call1_nocache", lambda: policy_call(1, False, cache=False)),
+            ("call1_nostep", lambda: policy_call(1, False, steps=False)),
             ("call32", lambda: policy_call(32, False))]
     jobs += [("train_rest", lambda b=b: train_step(b)) for b in train_batches[1:]]
     for name, job in jobs:

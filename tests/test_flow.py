@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from posa_jax.models.flow import FlowTransformer, euler_sample, timestep_embedding
+from posa_jax.models.flow import FlowTransformer, euler_sample, step_times, timestep_embedding
 
 
 def test_euler_integrates_constant_field_exactly():
@@ -108,6 +108,40 @@ def test_observation_memory_cache_gives_the_uncached_velocity():
     np.testing.assert_allclose(inter_c["intermediates"]["block1"]["cross_attn_weights"][0],
                                inter["intermediates"]["block1"]["cross_attn_weights"][0],
                                atol=1e-6)
+
+
+@pytest.mark.parametrize("scan", [False, True])
+def test_step_cache_gives_the_velocity_at_each_step(scan):
+    """The step cache (the time token's keys and values at every sampler time, joined to the
+    observation cache before the loop) gives, from its n-th entry alone, the velocity at the
+    n-th time, with the last block's cross-attention weights; adaLN refuses it."""
+    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=4, num_heads=4, scan=scan)
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
+    params = model.init(jax.random.key(0), x, jnp.zeros(2), obs)
+    memory = model.apply(params, None, None, obs, memory_only=True)
+    taus = step_times(5)
+    # the times euler_sample hands an indexed field: x_1[:, k] = dt * (tau_k / dt)
+    seen = euler_sample(lambda z, tau, k: jnp.zeros_like(z).at[:, k].set(tau * 5.0),
+                        jnp.zeros((1, 5)), 5, indexed=True)
+    np.testing.assert_allclose(seen[0], taus, rtol=1e-6)
+    np.testing.assert_allclose(taus, [0.0, 0.2, 0.4, 0.6, 0.8], rtol=1e-6)
+    steps = model.apply(params, None, taus, None, memory=memory, step_memory=True)
+    assert len(steps) == 4 and steps[0][0].shape == (5, 2, 8, 4, 8)
+    for n in (0, 3):
+        tau = jnp.full((2,), taus[n])
+        ref, inter = model.apply(params, x, tau, obs, mutable=["intermediates"])
+        kv = jax.tree.map(lambda a: a[n], steps)
+        v, inter_c = model.apply(params, x, None, None, step_kv=kv, mutable=["intermediates"])
+        np.testing.assert_allclose(v, ref, atol=1e-5)
+        np.testing.assert_allclose(inter_c["intermediates"]["block3"]["cross_attn_weights"][0],
+                                   inter["intermediates"]["block3"]["cross_attn_weights"][0],
+                                   atol=1e-6)
+    ada = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4, adaln=True)
+    p_ada = ada.init(jax.random.key(0), x, jnp.zeros(2), obs)
+    with pytest.raises(ValueError, match="adaln off"):
+        ada.apply(p_ada, None, taus, None, memory=memory[:2], step_memory=True)
 
 
 @pytest.mark.parametrize("adaln", [False, True])

@@ -24,8 +24,16 @@ Observation memory cache: the memory's LayerNorm is per token, so every memory t
 time token is the same at each of the sampler's steps, and so are their cross-attention keys
 and values. ``FlowTransformer(None, None, obs_tokens, memory_only=True)`` computes those once
 (a tuple over blocks of keys and values [B, S, heads, head_dim]); ``__call__(x_tau, tau, None,
-memory=that)`` then projects only the time token. Same parameters, same numbers as the uncached call (a test checks it); the sampler
-saves the observation tokens' projections at every step (2 x depth matmuls over S tokens).
+memory=that)`` then projects only the time token. Same parameters, same numbers as the uncached
+call (a test checks it); the sampler saves the observation tokens' projections at every step
+(2 x depth matmuls over S tokens).
+
+Step cache: the time token depends on tau alone, and the sampler's times are known in advance.
+``__call__(None, taus [N], None, memory=cache, step_memory=True)`` embeds all N times at once
+and returns, per block, the whole memory's keys and values at each of them [N, B, 1 + S, heads,
+head_dim]; ``__call__(x_tau, None, None, step_kv=entry n of it)`` is then the velocity at the
+n-th time, with no time MLP, time-token projections or concatenation inside the sampler's loop
+(the same numbers again; without adaLN, whose condition is the time's embedding).
 """
 
 from __future__ import annotations
@@ -67,13 +75,20 @@ class Attention(nn.Module):
     @nn.compact
     def __call__(self, x, kv, mask=None, return_weights: bool = False, cached=None,
                  kv_only: bool = False):
-        """``cached`` (keys, values) [B, S', heads, hd] are appended after kv's own; with
-        ``kv_only`` the call returns kv's (keys, values) and nothing else."""
-        d = kv.shape[-1]
+        """``cached`` (keys, values) [B, S', heads, hd] are appended after kv's own (with
+        ``kv`` None they are all the keys and values); with ``kv_only`` the call returns kv's
+        (keys, values) and nothing else."""
+        d = (x if kv is None else kv).shape[-1]
         hd = d // self.num_heads
         project = lambda names, y: fused_dense(self, names, y, (self.num_heads, hd),  # noqa
                                                self.dtype, self.fused)
-        if kv is x and not kv_only:  # self-attention: q, k, v from one input
+        if kv is None:  # the keys and values are the cache alone (the sampler's step cache)
+            if cached is None:
+                raise ValueError("Attention: kv=None needs cached (keys, values)")
+            q = project(("query",), x)[0]
+            k, v = (c.astype(q.dtype) for c in cached)
+            cached = None
+        elif kv is x and not kv_only:  # self-attention: q, k, v from one input
             q, k, v = project(("query", "key", "value"), x)
         else:
             k, v = project(("key", "value"), kv)
@@ -115,7 +130,8 @@ class DecoderBlock(nn.Module):
     def __call__(self, x, mem, deterministic: bool = True, cached=None,
                  memory_only: bool = False, cond=None):
         """``memory_only``: the cross-attention (keys, values) of ``mem`` (x unused); else the
-        block's output, with ``cached`` memory keys/values appended after ``mem``'s own."""
+        block's output, with ``cached`` memory keys/values appended after ``mem``'s own (with
+        ``mem`` None, ``cached`` is the whole memory's)."""
         cross = Attention(self.num_heads, self.dtype, self.attention_impl, self.fused_qkv,
                           name="cross_attn")
         if memory_only:
@@ -187,13 +203,32 @@ class FlowTransformer(nn.Module):
 
     @nn.compact
     def __call__(self, x_tau: jnp.ndarray | None, tau: jnp.ndarray | None, obs_tokens,
-                 deterministic: bool = True, memory=None, memory_only: bool = False):
+                 deterministic: bool = True, memory=None, memory_only: bool = False,
+                 step_memory: bool = False, step_kv=None):
         """x_tau [B, T, A], tau [B], obs_tokens [B, S, D_obs] -> velocity [B, T, A] float32.
 
         ``memory_only``: returns the observation memory cache (module docstring; x_tau and tau
-        unused); ``memory``: that cache, in place of ``obs_tokens`` (which may then be None)."""
+        unused); ``memory``: that cache, in place of ``obs_tokens`` (which may then be None).
+        ``step_memory``: with ``memory`` and the sampler's times ``tau`` [N], returns the step
+        cache (module docstring); ``step_kv``: one step's entry of it, in place of ``memory``
+        and ``tau`` (both unused)."""
         d = self.width
+        if (step_memory or step_kv is not None) and self.adaln:
+            raise ValueError("the sampler's step cache needs flow.adaln off: adaLN conditions "
+                             "every block on tau and the observation tokens")
+
+        def time_embedding(t):  # [N] -> [N, D]
+            e = timestep_embedding(t, d)
+            return nn.Dense(d, dtype=self.dtype, name="time_fc2")(
+                nn.gelu(nn.Dense(4 * d, dtype=self.dtype, name="time_fc1")(e)))
+
         mem_norm = nn.LayerNorm(dtype=self.dtype, name="mem_norm")
+        if step_memory:
+            if memory is None or tau is None:
+                raise ValueError("step_memory needs memory (the observation cache) and tau")
+            return self._step_memory(time_embedding(tau), mem_norm, memory)
+        if step_kv is not None:
+            return self._velocity(x_tau, None, None, step_kv, deterministic)
         if memory is None:  # the observation part of the memory: per-token, tau-free
             obs = nn.Dense(d, dtype=self.dtype, name="obs_proj")(obs_tokens)
             mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
@@ -205,13 +240,8 @@ class FlowTransformer(nn.Module):
         else:
             mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
                                  (1 + memory[0][0].shape[1], d))
-        b, t, a = x_tau.shape
-        if (t, a) != (self.chunk, self.action_dim):
-            raise ValueError(f"action chunk has shape [{t}, {a}], expected "
-                             f"[{self.chunk}, {self.action_dim}] (config.model.chunk, action_dim)")
-        temb = timestep_embedding(tau, d)
-        temb = nn.Dense(d, dtype=self.dtype, name="time_fc2")(
-            nn.gelu(nn.Dense(4 * d, dtype=self.dtype, name="time_fc1")(temb)))
+        b = self._check_chunk(x_tau)
+        temb = time_embedding(tau)
         cond = None
         if self.adaln:
             if self.global_tokens and obs_tokens is None:
@@ -223,6 +253,38 @@ class FlowTransformer(nn.Module):
         mem_t = mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))
         mem = mem_t if memory is not None else jnp.concatenate(
             [mem_t.astype(mem_obs.dtype), mem_obs], axis=1)
+        return self._velocity(x_tau, mem, cond, memory, deterministic)
+
+    def _check_chunk(self, x_tau) -> int:
+        b, t, a = x_tau.shape
+        if (t, a) != (self.chunk, self.action_dim):
+            raise ValueError(f"action chunk has shape [{t}, {a}], expected "
+                             f"[{self.chunk}, {self.action_dim}] (config.model.chunk, action_dim)")
+        return b
+
+    def _step_memory(self, temb, mem_norm, memory):
+        """temb [N, D] (the sampler's N times), memory (the observation cache) -> per block
+        (keys, values) [N, B, 1 + S, heads, hd]: the time token's, then the observations'."""
+        mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
+                             (1 + memory[0][0].shape[1], self.width))
+        mem_t = mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))       # [N, 1, D]
+        out = []
+        for i, (k_obs, v_obs) in enumerate(memory):
+            kv_t = self._block(i)(None, mem_t, memory_only=True)              # [N, 1, H, hd]
+
+            def join(t, o):
+                n, b = t.shape[0], o.shape[0]
+                return jnp.concatenate(
+                    [jnp.broadcast_to(t[:, None], (n, b) + t.shape[1:]),
+                     jnp.broadcast_to(o[None].astype(t.dtype), (n,) + o.shape)], axis=2)
+            out.append((join(kv_t[0], k_obs), join(kv_t[1], v_obs)))
+        return tuple(out)
+
+    def _velocity(self, x_tau, mem, cond, cached, deterministic):
+        """The action tokens through the blocks: memory ``mem`` (None: ``cached`` is the
+        whole memory's keys and values), ``cached`` per block or None."""
+        self._check_chunk(x_tau)
+        t, a, d = self.chunk, self.action_dim, self.width
         x = nn.Dense(d, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype))
         pos = self.param("action_pos", nn.initializers.normal(0.02), (t, d))
         x = x + pos.astype(x.dtype)
@@ -230,22 +292,28 @@ class FlowTransformer(nn.Module):
         # the last block sows the cross-attention weights, and dropout draws rngs: unrolled
         if self.scan and self.depth > 2 and (deterministic or not self.dropout):
             first = self.depth - 1
-            cached = None if memory is None else jax.tree.map(
-                lambda *a: jnp.stack(a), *memory[:first])
+            stacked = None if cached is None else jax.tree.map(
+                lambda *a: jnp.stack(a), *cached[:first])
             x = scan_blocks(self, self._block(0, parent=None, name=None),
-                            [f"block{i}" for i in range(first)], x, cached,
+                            [f"block{i}" for i in range(first)], x, stacked,
                             lambda blk, h, c: blk(h, mem, True, cached=c, cond=cond))
         for i in range(first, self.depth):
             x = self._block(i)(x, mem, deterministic,
-                               cached=None if memory is None else memory[i], cond=cond)
+                               cached=None if cached is None else cached[i], cond=cond)
         x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
+
+
+def step_times(num_steps: int) -> jnp.ndarray:
+    """The times tau [num_steps] float32 at which ``euler_sample`` calls the velocity, as it
+    computes them."""
+    return jnp.arange(num_steps, dtype=jnp.int32) * (1.0 / num_steps)
 
 
 def euler_sample(velocity_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
                  z0: jnp.ndarray, num_steps: int, unroll: bool = False,
                  known: jnp.ndarray | None = None,
-                 weights: jnp.ndarray | None = None) -> jnp.ndarray:
+                 weights: jnp.ndarray | None = None, indexed: bool = False) -> jnp.ndarray:
     """Integrate dx/dtau = velocity_fn(x, tau) from tau = 0 (x = z0) to tau = 1 with
     ``num_steps`` equal Euler steps. z0 [B, ...]; velocity_fn gets tau [B]. Returns x_1.
     ``unroll``: the steps as straight-line code instead of a loop (same numbers; a longer
@@ -255,7 +323,9 @@ def euler_sample(velocity_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
     step the entries are pulled onto the known values' own path, x <- w ((1 - tau) z0 +
     tau known) + (1 - w) x, and x_1 <- w known + (1 - w) x_1 at the end, so w = 1 entries come
     out as ``known`` and the network fills in the rest consistently with them (replacement
-    guidance; for chunks: the actions a receding-horizon policy already committed to)."""
+    guidance; for chunks: the actions a receding-horizon policy already committed to).
+    ``indexed``: velocity_fn(x, tau, k) also gets the step's index k (int32 scalar), for
+    per-step values computed before the loop (``step_times``, the flow's step cache)."""
     dt = 1.0 / num_steps
     if (known is None) != (weights is None):
         raise ValueError("euler_sample: pass both known and weights, or neither")
@@ -270,7 +340,8 @@ def euler_sample(velocity_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
     def body(k, x):
         tau = jnp.full((x.shape[0],), k * dt, jnp.float32)
         x = pin(x, tau)
-        return x + dt * velocity_fn(x, tau).astype(x.dtype)
+        v = velocity_fn(x, tau, k) if indexed else velocity_fn(x, tau)
+        return x + dt * v.astype(x.dtype)
 
     x1 = jax.lax.fori_loop(0, num_steps, body, z0, unroll=bool(unroll) or None)
     return pin(x1, jnp.ones((x1.shape[0],), jnp.float32))

@@ -65,7 +65,7 @@ import ml_collections
 from posa_jax import actions as actions_lib
 from posa_jax import anchors, losses
 from posa_jax.models.anchor import AnchorHead
-from posa_jax.models.flow import FlowTransformer, euler_sample
+from posa_jax.models.flow import FlowTransformer, euler_sample, step_times
 from posa_jax.models.grasp import GraspHead, grasp_errors, map_moments, pool
 from posa_jax.models.text import TextEncoder
 from posa_jax.models.vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD, ViT, \
@@ -403,6 +403,14 @@ class PosAPolicy(nn.Module):
         flow's observation cache from ``flow_memory``, in place of obs)."""
         return self.flow(x_tau, tau, obs_tokens, deterministic, memory=memory)
 
+    def flow_step_memory(self, memory, taus):
+        """The flow's step cache (``models.flow``) at the sampler's times taus [N]."""
+        return self.flow(None, taus, None, memory=memory, step_memory=True)
+
+    def step_velocity(self, x_tau, step_kv):
+        """x_tau [B, T, A] -> v [B, T, A] float32 from one entry of the step cache."""
+        return self.flow(x_tau, None, None, step_kv=step_kv)
+
     def flow_memory(self, obs_tokens):
         """obs [B, S, W] -> the flow transformer's observation keys/values (``models.flow``)."""
         return self.flow(None, None, obs_tokens, memory_only=True)
@@ -639,11 +647,14 @@ def compute_loss(model: PosAPolicy, params, batch: dict, rng: jax.Array,
 def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
                    num_steps: int | None = None, return_encoding: bool = False,
                    unroll: bool = False, cache_memory: bool = True,
-                   known: jnp.ndarray | None = None, weights: jnp.ndarray | None = None):
+                   known: jnp.ndarray | None = None, weights: jnp.ndarray | None = None,
+                   cache_steps: bool = True):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
     (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``),
     unrolled into straight-line code with ``unroll`` (``euler_sample``). ``cache_memory``: the
-    observation's cross-attention keys/values computed once, not at every step (same numbers).
+    observation's cross-attention keys/values computed once, not at every step (same numbers);
+    with ``cache_steps`` too, the time token's at every step, before the loop (the flow's step
+    cache: fewer kernels a step, same numbers; without adaLN).
     ``known`` [B,T,A] (normalised) with ``weights`` broadcastable to it: inpainting, the
     weight-1 entries pinned to ``known`` (``euler_sample``).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
@@ -661,6 +672,18 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     cache_memory = cache_memory and not m.flow.adaln  # adaLN reads obs tokens
     memory = model.apply(variables, obs_tokens, method=PosAPolicy.flow_memory) \
         if cache_memory else None
+
+    if cache_memory and cache_steps:
+        step_mem = model.apply(variables, memory, step_times(steps),
+                               method=PosAPolicy.flow_step_memory)
+
+        def velocity(x, tau, k):
+            kv = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, k, keepdims=False),
+                              step_mem)
+            return model.apply(variables, x, kv, method=PosAPolicy.step_velocity)
+
+        actions = euler_sample(velocity, z0, steps, unroll, known, weights, indexed=True)
+        return (actions, enc) if return_encoding else actions
 
     def velocity(x, tau):
         return model.apply(variables, x, tau, None if cache_memory else obs_tokens,
