@@ -217,6 +217,8 @@ def main():
                     "keep XLA's attention")
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--compile_only", action="store_true", help="the policy calls compiled and "
+                    "their kernels counted, not timed (e.g. the paper config on a CPU)")
     ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
                     "train, call1_qkv, call1_unrolled, call1_nocache, call1_nostep, call32, train_rest "
                     "(default: all, in "
@@ -234,6 +236,7 @@ def main():
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
+               compile_only=bool(args.compile_only),
                attention_modules=cudnn_modules,
                batch_images_per_sample=2)
     print(json.dumps(res), flush=True)
@@ -274,6 +277,13 @@ def main():
         name = (f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
                 + ("_qkv" if fused else "") + ("" if steps or not cache else "_nostep"))
         log(f"policy call {name}: compiled")
+        if args.compile_only:
+            res["policy_call"][name] = dict(flow_steps=config.loss.flow_steps, unrolled=unroll,
+                                            memory_cache=cache, step_cache=cache and steps,
+                                            fused_qkv=fused, batch=b,
+                                            kernels=kernel_counts(compiled))
+            log(f"policy call {name}: kernels {res['policy_call'][name]['kernels']}")
+            return
         # timed through the jit, as a caller calls it: on an H100 the AOT object's own calls
         # ran at 60 ms against a 27 ms train step (results/gpu/step_h100_78cf1bf)
         med, p90 = timed(call, params, obs, jax.random.key(1), repeats=repeats)
