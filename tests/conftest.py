@@ -89,11 +89,13 @@ def env():
 
 
 _COMPILE_SECONDS = [0.0]   # XLA backend compiles of this process, summed (the timeline's)
+_COMPILES: dict = {}       # the same by program name, since the last test
 
 
-def _count_compile(event: str, seconds: float, **_) -> None:
+def _count_compile(event: str, seconds: float, fun_name: str = "?", **_) -> None:
     if event == "/jax/core/compile/backend_compile_duration":
         _COMPILE_SECONDS[0] += seconds
+        _COMPILES[fun_name] = _COMPILES.get(fun_name, 0.0) + seconds
 
 
 if os.environ.get("POSA_TEST_TIMELINE"):
@@ -106,14 +108,17 @@ def pytest_runtest_protocol(item, nextitem):
     """With POSA_TEST_TIMELINE=FILE, one JSON line per test (worker, test, start, end: setup,
     call and teardown together; compile_s: its XLA compiles in this process, not in the
     subprocesses it starts), to see how the two CI workers share the suite and where it
-    compiles."""
+    compiles; compiles: the programs that took a second or more, by name)."""
     import json
     import time
     t0, c0 = time.time(), _COMPILE_SECONDS[0]
+    _COMPILES.clear()
     yield
     path = os.environ.get("POSA_TEST_TIMELINE")
     if path:
+        named = {k: round(v, 2) for k, v in _COMPILES.items() if v >= 1.0}
         with open(path, "a") as f:
             f.write(json.dumps(dict(worker=os.environ.get("PYTEST_XDIST_WORKER", "main"),
                                     test=item.nodeid, start=t0, end=time.time(),
-                                    compile_s=round(_COMPILE_SECONDS[0] - c0, 2))) + "\n")
+                                    compile_s=round(_COMPILE_SECONDS[0] - c0, 2),
+                                    compiles=named)) + "\n")
