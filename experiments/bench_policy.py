@@ -41,6 +41,20 @@ def log(msg):
     print(f"[bench_policy +{time.perf_counter() - START:.0f} s] {msg}", flush=True)
 
 
+def log_profile(what: str, profile: dict, digits: int, scopes: int, per: str = "") -> None:
+    """One line of ``profile_calls``' summary: kernels, their time against the wall, by class
+    and by the busiest ``scopes`` model scopes (nothing where no device plane was traced)."""
+    if "kernel_ms_per_call" not in profile:
+        return
+    ms = lambda v: f"{v:.{digits}f}"  # noqa: E731
+    log(f"{what}: {profile['kernels_per_call']:.0f} kernels, "
+        f"{ms(profile['kernel_ms_per_call'])} ms of kernels in "
+        f"{ms(profile['wall_ms_per_call'])} ms{per}; by class "
+        + ", ".join(f"{t['class']} {ms(t['ms_per_call'])}" for t in profile["by_class"])
+        + "; by scope " + ", ".join(f"{t['scope']} {ms(t['ms_per_call'])}"
+                                    for t in profile.get("by_scope", [])[:scopes]))
+
+
 def host_params(init_fn, *args, seed: int = 0):
     """Random parameters of ``init_fn(*args)``'s shapes, drawn with numpy on the host: weights
     N(0, 0.02), norm scales 1, biases 0. Timing does not depend on the values; drawing them
@@ -277,10 +291,10 @@ def main():
         name = (f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
                 + ("_qkv" if fused else "") + ("" if steps or not cache else "_nostep"))
         log(f"policy call {name}: compiled")
+        meta = dict(flow_steps=config.loss.flow_steps, unrolled=unroll, memory_cache=cache,
+                    step_cache=cache and steps)
         if args.compile_only:
-            res["policy_call"][name] = dict(flow_steps=config.loss.flow_steps, unrolled=unroll,
-                                            memory_cache=cache, step_cache=cache and steps,
-                                            fused_qkv=fused, batch=b,
+            res["policy_call"][name] = dict(meta, fused_qkv=fused, batch=b,
                                             kernels=kernel_counts(compiled))
             log(f"policy call {name}: kernels {res['policy_call'][name]['kernels']}")
             return
@@ -293,18 +307,10 @@ def main():
         profile = profile_calls(lambda: call(params, obs, jax.random.key(1)), calls=10,
                                 op_names=op_names(compiled.as_text()))
         res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
-                                        aot_object_median_ms=1e3 * aot_med,
-                                        flow_steps=config.loss.flow_steps, unrolled=unroll,
-                                        memory_cache=cache, step_cache=cache and steps,
+                                        aot_object_median_ms=1e3 * aot_med, **meta,
                                         program=program_stats(lowered, compiled, med),
                                         profile=profile)
-        if "kernel_ms_per_call" in profile:
-            log(f"policy call {name}: {profile['kernels_per_call']:.0f} kernels, "
-                f"{profile['kernel_ms_per_call']:.2f} ms of kernels in "
-                f"{profile['wall_ms_per_call']:.2f} ms a call; by class "
-                + ", ".join(f"{t['class']} {t['ms_per_call']:.2f}" for t in profile["by_class"])
-                + "; by scope " + ", ".join(f"{t['scope']} {t['ms_per_call']:.2f}"
-                                            for t in profile.get("by_scope", [])[:10]))
+        log_profile(f"policy call {name}", profile, 2, 10, " a call")
         log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f}); through the AOT "
             f"object {1e3 * aot_med:.2f} ms")
 
@@ -340,13 +346,7 @@ def main():
         entry = dict(step_ms=1e3 * med, samples_per_s=b / med, images_per_s=2 * b / med,
                      flops_per_step=prog["flops"], compiled_flops=prog["compiled_flops"],
                      peak_bytes=peak_bytes(), kernels=prog["kernels"], profile=profile)
-        if "kernel_ms_per_call" in profile:
-            log(f"train step batch {b}: {profile['kernels_per_call']:.0f} kernels, "
-                f"{profile['kernel_ms_per_call']:.1f} ms of kernels in "
-                f"{profile['wall_ms_per_call']:.1f} ms; by class "
-                + ", ".join(f"{t['class']} {t['ms_per_call']:.1f}" for t in profile["by_class"])
-                + "; by scope " + ", ".join(f"{t['scope']} {t['ms_per_call']:.1f}"
-                                            for t in profile.get("by_scope", [])[:12]))
+        log_profile(f"train step batch {b}", profile, 1, 12)
         if kind and prog["flops"]:
             entry["mfu"] = prog["flops"] / med / PEAK_BF16[kind]
         res["train_step"][f"batch{b}"] = entry

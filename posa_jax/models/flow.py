@@ -231,16 +231,14 @@ class FlowTransformer(nn.Module):
             return self._velocity(x_tau, None, None, step_kv, deterministic)
         if memory is None:  # the observation part of the memory: per-token, tau-free
             obs = nn.Dense(d, dtype=self.dtype, name="obs_proj")(obs_tokens)
-            mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
-                                 (1 + obs.shape[1], d))
+            mem_pos = self._memory_pos(obs.shape[1])
             mem_obs = mem_norm(obs + mem_pos[1:].astype(obs.dtype))
             if memory_only:
                 return tuple(self._block(i)(None, mem_obs, memory_only=True)
                              for i in range(self.depth))
         else:
-            mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
-                                 (1 + memory[0][0].shape[1], d))
-        b = self._check_chunk(x_tau)
+            mem_pos = self._memory_pos(memory[0][0].shape[1])
+        b = x_tau.shape[0]
         temb = time_embedding(tau)
         cond = None
         if self.adaln:
@@ -250,41 +248,46 @@ class FlowTransformer(nn.Module):
             if self.global_tokens:
                 g = obs_tokens[:, -self.global_tokens:].reshape(b, -1)
                 cond = cond + nn.Dense(d, dtype=self.dtype, name="cond_proj")(g)
-        mem_t = mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))
+        mem_t = self._time_token(temb, mem_norm, mem_pos)
         mem = mem_t if memory is not None else jnp.concatenate(
             [mem_t.astype(mem_obs.dtype), mem_obs], axis=1)
         return self._velocity(x_tau, mem, cond, memory, deterministic)
 
-    def _check_chunk(self, x_tau) -> int:
-        b, t, a = x_tau.shape
-        if (t, a) != (self.chunk, self.action_dim):
-            raise ValueError(f"action chunk has shape [{t}, {a}], expected "
-                             f"[{self.chunk}, {self.action_dim}] (config.model.chunk, action_dim)")
-        return b
+    def _memory_pos(self, num_obs: int) -> jnp.ndarray:
+        """The memory's position table [1 + num_obs, D]: the time token's row, then the
+        observation tokens'."""
+        return self.param("memory_pos", nn.initializers.normal(0.02), (1 + num_obs, self.width))
+
+    @staticmethod
+    def _time_token(temb, mem_norm, mem_pos):
+        """temb [N, D] -> the memory's time token [N, 1, D]."""
+        return mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))
 
     def _step_memory(self, temb, mem_norm, memory):
         """temb [N, D] (the sampler's N times), memory (the observation cache) -> per block
         (keys, values) [N, B, 1 + S, heads, hd]: the time token's, then the observations'."""
-        mem_pos = self.param("memory_pos", nn.initializers.normal(0.02),
-                             (1 + memory[0][0].shape[1], self.width))
-        mem_t = mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))       # [N, 1, D]
+        mem_t = self._time_token(temb, mem_norm, self._memory_pos(memory[0][0].shape[1]))
+
+        def join(t, o):  # t [N, 1, H, hd], o [B, S, H, hd] -> [N, B, 1 + S, H, hd]
+            n, b = t.shape[0], o.shape[0]
+            return jnp.concatenate(
+                [jnp.broadcast_to(t[:, None], (n, b) + t.shape[1:]),
+                 jnp.broadcast_to(o[None].astype(t.dtype), (n,) + o.shape)], axis=2)
+
         out = []
         for i, (k_obs, v_obs) in enumerate(memory):
-            kv_t = self._block(i)(None, mem_t, memory_only=True)              # [N, 1, H, hd]
-
-            def join(t, o):
-                n, b = t.shape[0], o.shape[0]
-                return jnp.concatenate(
-                    [jnp.broadcast_to(t[:, None], (n, b) + t.shape[1:]),
-                     jnp.broadcast_to(o[None].astype(t.dtype), (n,) + o.shape)], axis=2)
-            out.append((join(kv_t[0], k_obs), join(kv_t[1], v_obs)))
+            k_t, v_t = self._block(i)(None, mem_t, memory_only=True)          # [N, 1, H, hd]
+            out.append((join(k_t, k_obs), join(v_t, v_obs)))
         return tuple(out)
 
     def _velocity(self, x_tau, mem, cond, cached, deterministic):
         """The action tokens through the blocks: memory ``mem`` (None: ``cached`` is the
         whole memory's keys and values), ``cached`` per block or None."""
-        self._check_chunk(x_tau)
-        t, a, d = self.chunk, self.action_dim, self.width
+        _, t, a = x_tau.shape
+        if (t, a) != (self.chunk, self.action_dim):
+            raise ValueError(f"action chunk has shape [{t}, {a}], expected "
+                             f"[{self.chunk}, {self.action_dim}] (config.model.chunk, action_dim)")
+        d = self.width
         x = nn.Dense(d, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype))
         pos = self.param("action_pos", nn.initializers.normal(0.02), (t, d))
         x = x + pos.astype(x.dtype)

@@ -673,7 +673,8 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     memory = model.apply(variables, obs_tokens, method=PosAPolicy.flow_memory) \
         if cache_memory else None
 
-    if cache_memory and cache_steps:
+    indexed = cache_memory and cache_steps
+    if indexed:
         step_mem = model.apply(variables, memory, step_times(steps),
                                method=PosAPolicy.flow_step_memory)
 
@@ -681,13 +682,10 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
             kv = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, k, keepdims=False),
                               step_mem)
             return model.apply(variables, x, kv, method=PosAPolicy.step_velocity)
+    else:
+        def velocity(x, tau):
+            return model.apply(variables, x, tau, None if cache_memory else obs_tokens,
+                               memory=memory, method=PosAPolicy.velocity)
 
-        actions = euler_sample(velocity, z0, steps, unroll, known, weights, indexed=True)
-        return (actions, enc) if return_encoding else actions
-
-    def velocity(x, tau):
-        return model.apply(variables, x, tau, None if cache_memory else obs_tokens,
-                           memory=memory, method=PosAPolicy.velocity)
-
-    actions = euler_sample(velocity, z0, steps, unroll, known, weights)
+    actions = euler_sample(velocity, z0, steps, unroll, known, weights, indexed=indexed)
     return (actions, enc) if return_encoding else actions
