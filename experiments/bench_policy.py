@@ -233,6 +233,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--compile_only", action="store_true", help="the policy calls compiled and "
                     "their kernels counted, not timed (e.g. the paper config on a CPU)")
+    ap.add_argument("--hlo_dir", default="", help="write each policy call's compiled HLO "
+                    "there, as <name>.hlo.txt (to read its kernels offline)")
     ap.add_argument("--only", default="", help="comma-separated subset of: encoders, call1, "
                     "train, call1_qkv, call1_unrolled, call1_nocache, call1_nostep, call32, train_rest "
                     "(default: all, in "
@@ -291,6 +293,10 @@ def main():
         name = (f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
                 + ("_qkv" if fused else "") + ("" if steps or not cache else "_nostep"))
         log(f"policy call {name}: compiled")
+        if args.hlo_dir:
+            os.makedirs(args.hlo_dir, exist_ok=True)
+            with open(os.path.join(args.hlo_dir, f"{name}.hlo.txt"), "w") as f:
+                f.write(compiled.as_text())
         meta = dict(flow_steps=config.loss.flow_steps, unrolled=unroll, memory_cache=cache,
                     step_cache=cache and steps)
         if args.compile_only:

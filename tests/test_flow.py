@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from posa_jax.models.flow import FlowTransformer, euler_sample, step_times, timestep_embedding
+from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_times, \
+    timestep_embedding
 
 
 def test_euler_integrates_constant_field_exactly():
@@ -142,6 +143,42 @@ def test_step_cache_gives_the_velocity_at_each_step(scan):
     p_ada = ada.init(jax.random.key(0), x, jnp.zeros(2), obs)
     with pytest.raises(ValueError, match="adaln off"):
         ada.apply(p_ada, None, taus, None, memory=memory[:2], step_memory=True)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
+    """``loop_params``: the Dense weights and action positions in bfloat16, the head and the
+    LayerNorms in float32, and a bfloat16 flow (adaLN, both caches' paths) computes the same
+    velocity from them, bit for bit."""
+    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4,
+                            adaln=True, global_tokens=2, dtype=jnp.bfloat16, fused_qkv=fused)
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    tau = jnp.array([0.2, 0.7])
+    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
+    params = model.init(jax.random.key(0), x, tau, obs)["params"]
+    # adaLN starts at zero (the blocks the identity): every weight moved off its init
+    leaves, tree = jax.tree.flatten(params)
+    params = jax.tree.unflatten(tree, [a + 0.05 * rng.normal(size=a.shape).astype(a.dtype)
+                                       for a in leaves])
+    cast = loop_params(params, jnp.bfloat16)
+    assert cast["block0"]["self_attn"]["query"]["kernel"].dtype == jnp.bfloat16
+    assert cast["block1"]["fc2"]["bias"].dtype == jnp.bfloat16
+    assert cast["action_pos"].dtype == jnp.bfloat16
+    assert cast["head"]["kernel"].dtype == jnp.float32
+    assert cast["ln_f"]["scale"].dtype == cast["mem_norm"]["bias"].dtype == jnp.float32
+    assert loop_params(params, jnp.float32) is params
+    velocity = jax.jit(lambda p: model.apply({"params": p}, x, tau, obs))
+    np.testing.assert_array_equal(velocity(cast), velocity(params))
+    plain = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4,
+                            dtype=jnp.bfloat16, fused_qkv=fused)
+    p2 = plain.init(jax.random.key(1), x, tau, obs)["params"]
+    memory = plain.apply({"params": p2}, None, None, obs, memory_only=True)
+    steps = plain.apply({"params": p2}, None, step_times(3), None, memory=memory,
+                        step_memory=True)
+    kv = jax.tree.map(lambda a: a[1], steps)
+    step_v = jax.jit(lambda p: plain.apply({"params": p}, x, None, None, step_kv=kv))
+    np.testing.assert_array_equal(step_v(loop_params(p2, jnp.bfloat16)), step_v(p2))
 
 
 @pytest.mark.parametrize("adaln", [False, True])

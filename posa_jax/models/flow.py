@@ -307,6 +307,28 @@ class FlowTransformer(nn.Module):
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
 
 
+def loop_params(params: dict, dtype) -> dict:
+    """A ``FlowTransformer``'s parameters with every Dense's kernel and bias (but the float32
+    head's) and the action positions in ``dtype``, the compute dtype: the modules cast them so
+    at each use, so the numbers are the same bit for bit. For the sampler's loop, whose body
+    XLA does not rid of those casts: the paper call on an H100 spent 747 convert kernels (1.47
+    ms of its 9.07) mostly on the flow's weights, again at every Euler step. LayerNorms keep
+    float32 (they compute in it)."""
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.float32:
+        return params
+
+    def cast(tree, name=""):
+        if not isinstance(tree, dict) and not hasattr(tree, "items"):
+            return tree
+        dense = "kernel" in tree and name != "head"
+        return {k: (v.astype(dtype) if (dense and k in ("kernel", "bias"))
+                    or k == "action_pos" else cast(v, k))
+                for k, v in tree.items()}
+
+    return cast(params)
+
+
 def step_times(num_steps: int) -> jnp.ndarray:
     """The times tau [num_steps] float32 at which ``euler_sample`` calls the velocity, as it
     computes them."""

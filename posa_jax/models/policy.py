@@ -65,7 +65,7 @@ import ml_collections
 from posa_jax import actions as actions_lib
 from posa_jax import anchors, losses
 from posa_jax.models.anchor import AnchorHead
-from posa_jax.models.flow import FlowTransformer, euler_sample, step_times
+from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_times
 from posa_jax.models.grasp import GraspHead, grasp_errors, map_moments, pool
 from posa_jax.models.text import TextEncoder
 from posa_jax.models.vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD, ViT, \
@@ -674,6 +674,8 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
         if cache_memory else None
 
     indexed = cache_memory and cache_steps
+    # the flow's matmul weights cast to the compute dtype once, not at every step: same numbers
+    variables = {"params": {**params, "flow": loop_params(params["flow"], model.dtype)}}
     if indexed:
         step_mem = model.apply(variables, memory, step_times(steps),
                                method=PosAPolicy.flow_step_memory)
