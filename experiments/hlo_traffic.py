@@ -118,7 +118,8 @@ def run(args, overrides):
     cfg.train.batch_size = args.batch
     validate_config(cfg)
     tmp = tempfile.mkdtemp(prefix="hlo_traffic_")
-    write_dataset(tmp, cfg.data.name, 8, 60, cfg.model.image_size)
+    # 60-step episodes give about 52 windows each: enough of them for one batch
+    write_dataset(tmp, cfg.data.name, max(8, args.batch // 40 + 2), 60, cfg.model.image_size)
     cfg.data.dir = tmp
     tokenizer = make_tokenizer(cfg)
     _, loader = open_data(cfg, tokenizer, "train", True, args.batch)
