@@ -575,6 +575,24 @@ def test_the_end_query_is_encoded_from_its_tokens_up_to_eos(tiny):
     np.testing.assert_allclose(embed(short), embed(padded), rtol=1e-5, atol=1e-6)
 
 
+def test_one_text_pass_serves_the_instruction_and_the_end_query(tiny):
+    """``encode(joint_text=True)`` (what ``sample_actions`` asks for): the instruction and the
+    end-effector query's padded ids as one text pass of B + 1 rows, with the two-pass
+    encoding's f_x, f_e and anchor maps to rounding, and one text pass fewer in the program."""
+    config, model, params, batch = tiny
+    assert config.loss.use_end_branch
+    enc = lambda joint: (lambda m, i, t: m.encode(i, t, joint_text=joint))  # noqa: E731
+    args = ({"params": params}, batch["images"][:2], batch["tokens"][:2])
+    two, one = (model.apply(*args, method=enc(j)) for j in (False, True))
+    for key in ("f_x", "f_e", "anchor_logits", "refined"):
+        np.testing.assert_allclose(one[key], two[key], rtol=1e-5, atol=1e-5, err_msg=key)
+    dots = lambda joint: str(jax.make_jaxpr(  # noqa: E731
+        lambda p, i, t: model.apply({"params": p}, i, t, method=enc(joint)))(*[
+            a for a in (params, *args[1:])])).count("dot_general")
+    depth = config.model.text.depth
+    assert dots(False) - dots(True) >= 4 * depth, "the end query still has its own text pass"
+
+
 def test_validation_compiles_once_for_every_batch(tiny):
     """``train.make_val_loss``: batch i's fixed key is traced, so the batches of a validation
     share one program (a static index compiled once per batch); the key still follows i."""

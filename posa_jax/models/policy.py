@@ -245,19 +245,30 @@ class PosAPolicy(nn.Module):
                                                                         m.dino.patch_size)
 
     # -- forward pieces ----------------------------------------------------------------------
-    def encode(self, images: jnp.ndarray, tokens: jnp.ndarray) -> dict[str, jnp.ndarray]:
+    def encode(self, images: jnp.ndarray, tokens: jnp.ndarray,
+               joint_text: bool = False) -> dict[str, jnp.ndarray]:
         """images uint8 [B, C, H, W, 3], tokens int32 [B, L] -> dict of f_x [B, Dt],
         f_e [Dt], clip_patches [B, C, N, Dv], anchor_logits [B, Q, C, N],
-        refined [B, C, Nd, Dd]."""
+        refined [B, C, Nd, Dd]. ``joint_text`` (inference): the instruction and the
+        end-effector query (its ids up to its EOS, padded to L) in one text pass of B + 1
+        rows, not two passes (the same f_e to rounding: the causal tower pools at the first
+        EOS; in training the batch's rows stay alone, so a data-parallel batch keeps its
+        split)."""
         m = self.config.model
         b, c = images.shape[:2]
         flat = images.reshape(b * c, *images.shape[2:])
         f_i = self.clip_vision(normalize_images(flat, CLIP_MEAN, CLIP_STD))["patch_tokens"]
         f_i = f_i.reshape(b, c, *f_i.shape[1:])
-        f_x = self.text(tokens)["embed"]
-        f_e = self.text(jnp.asarray(end_query_prefix(self.end_query_tokens,
-                                                     m.text.eos_token_id), jnp.int32)[None])
-        f_e = f_e["embed"][0]
+        eos, length = m.text.eos_token_id, tokens.shape[1]
+        query = end_query_prefix(self.end_query_tokens, eos)
+        if joint_text and self.num_queries > 1 and query[-1] == eos and len(query) <= length:
+            # after its EOS the row's ids are not read: padded with EOS to the batch's length
+            row = jnp.asarray(query + (eos,) * (length - len(query)), tokens.dtype)[None]
+            both = self.text(jnp.concatenate([tokens, row]))["embed"]
+            f_x, f_e = both[:-1], both[-1]
+        else:
+            f_x = self.text(tokens)["embed"]
+            f_e = self.text(jnp.asarray(query, jnp.int32)[None])["embed"][0]
         queries = f_x[:, None] if self.num_queries == 1 else jnp.stack(
             [f_x, jnp.broadcast_to(f_e, f_x.shape)], axis=1)
         logits = self.anchor_head(queries, f_i)
@@ -280,13 +291,14 @@ class PosAPolicy(nn.Module):
 
     def observation_tokens(self, images, tokens, state, grasp_pose=None,
                            cams=None, deterministic: bool = True,
-                           hand_yaw=None) -> jnp.ndarray:
-        """-> obs tokens [B, S, W] (and the encoder outputs, see ``encode``); S = C*Nd visual
+                           hand_yaw=None, joint_text: bool = False) -> jnp.ndarray:
+        """-> obs tokens [B, S, W] (and the encoder outputs, see ``encode``, which gets
+        ``joint_text``); S = C*Nd visual
         + 1 text + 1 state (``state_token``) + Q*C keypoints (``keypoints``) + 1 oracle
         (``oracle``: ``grasp_pose`` [B, 5], required then) + 1 predicted grasp
         (``grasp_head``, which needs ``hand_yaw`` [B], the TCP's yaw; its prediction [B, 5]
         is added to the dict as ``grasp_pred``)."""
-        enc = self.encode(images, tokens)
+        enc = self.encode(images, tokens, joint_text)
         return self._obs_from(enc, state, grasp_pose, cams, deterministic, hand_yaw), enc
 
     def _obs_from(self, enc, state, grasp_pose=None, cams=None, deterministic=True,
@@ -665,7 +677,7 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     cams = (obs["cam_K"], obs["cam_pose"]) if "cam_K" in obs else None
     obs_tokens, enc = model.apply(variables, obs["images"], obs["tokens"], obs["state"],
                                   obs.get("grasp_pose"), cams, True, obs.get("hand_yaw"),
-                                  method=PosAPolicy.observation_tokens)
+                                  joint_text=True, method=PosAPolicy.observation_tokens)
     z0 = jax.random.normal(rng, (obs["state"].shape[0], m.chunk, actions_lib.chunk_width(m)),
                            jnp.float32)
 
