@@ -148,8 +148,9 @@ def test_step_cache_gives_the_velocity_at_each_step(scan):
 @pytest.mark.parametrize("fused", [False, True])
 def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
     """``loop_params``: the Dense weights and action positions in bfloat16, the head and the
-    LayerNorms in float32, and a bfloat16 flow (adaLN, both caches' paths) computes the same
-    velocity from them, bit for bit."""
+    LayerNorms in float32 (with ``fused``, the self-attentions' q, k, v laid side by side too),
+    and a bfloat16 flow (adaLN, both caches' paths) computes the same velocity from them, bit
+    for bit."""
     model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4,
                             adaln=True, global_tokens=2, dtype=jnp.bfloat16, fused_qkv=fused)
     rng = np.random.default_rng(4)
@@ -161,7 +162,9 @@ def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
     leaves, tree = jax.tree.flatten(params)
     params = jax.tree.unflatten(tree, [a + 0.05 * rng.normal(size=a.shape).astype(a.dtype)
                                        for a in leaves])
-    cast = loop_params(params, jnp.bfloat16)
+    cast = loop_params(params, jnp.bfloat16, fused)
+    assert ("query+key+value" in cast["block0"]["self_attn"]) == fused
+    assert "query+key+value" not in cast["block0"]["cross_attn"]
     assert cast["block0"]["self_attn"]["query"]["kernel"].dtype == jnp.bfloat16
     assert cast["block1"]["fc2"]["bias"].dtype == jnp.bfloat16
     assert cast["action_pos"].dtype == jnp.bfloat16
@@ -170,6 +173,10 @@ def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
     assert loop_params(params, jnp.float32) is params
     velocity = jax.jit(lambda p: model.apply({"params": p}, x, tau, obs))
     np.testing.assert_array_equal(velocity(cast), velocity(params))
+    # fused: the q, k, v weights read side by side, not concatenated at each call
+    joins = lambda p: str(jax.make_jaxpr(  # noqa: E731
+        lambda q: model.apply({"params": q}, x, tau, obs))(p)).count("concatenate")
+    assert joins(params) - joins(cast) == (4 if fused else 0)  # kernel and bias, 2 blocks
     plain = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4,
                             dtype=jnp.bfloat16, fused_qkv=fused)
     p2 = plain.init(jax.random.key(1), x, tau, obs)["params"]
@@ -178,7 +185,7 @@ def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
                         step_memory=True)
     kv = jax.tree.map(lambda a: a[1], steps)
     step_v = jax.jit(lambda p: plain.apply({"params": p}, x, None, None, step_kv=kv))
-    np.testing.assert_array_equal(step_v(loop_params(p2, jnp.bfloat16)), step_v(p2))
+    np.testing.assert_array_equal(step_v(loop_params(p2, jnp.bfloat16, fused)), step_v(p2))
 
 
 @pytest.mark.parametrize("adaln", [False, True])

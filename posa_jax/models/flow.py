@@ -307,24 +307,32 @@ class FlowTransformer(nn.Module):
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
 
 
-def loop_params(params: dict, dtype) -> dict:
+def loop_params(params: dict, dtype, fused: bool = False) -> dict:
     """A ``FlowTransformer``'s parameters with every Dense's kernel and bias (but the float32
     head's) and the action positions in ``dtype``, the compute dtype: the modules cast them so
     at each use, so the numbers are the same bit for bit. For the sampler's loop, whose body
     XLA does not rid of those casts: the paper call on an H100 spent 747 convert kernels (1.47
     ms of its 9.07) mostly on the flow's weights, again at every Euler step. LayerNorms keep
-    float32 (they compute in it)."""
+    float32 (they compute in it). ``fused`` (a flow with ``fused_qkv``): each self-attention's
+    q, k and v kernels and biases also laid side by side once, as ``query+key+value``, which
+    ``vit.fused_dense`` then reads instead of concatenating them at every step."""
     dtype = jnp.dtype(dtype)
-    if dtype == jnp.float32:
+    if dtype == jnp.float32 and not fused:
         return params
 
     def cast(tree, name=""):
-        if not isinstance(tree, dict) and not hasattr(tree, "items"):
+        if not hasattr(tree, "items"):
             return tree
         dense = "kernel" in tree and name != "head"
-        return {k: (v.astype(dtype) if (dense and k in ("kernel", "bias"))
-                    or k == "action_pos" else cast(v, k))
-                for k, v in tree.items()}
+        out = {k: (v.astype(dtype) if (dense and k in ("kernel", "bias"))
+                   or k == "action_pos" else cast(v, k))
+               for k, v in tree.items()}
+        if fused and name == "self_attn":
+            names = ("query", "key", "value")
+            out["+".join(names)] = {
+                "kernel": jnp.concatenate([out[n]["kernel"] for n in names], axis=1),
+                "bias": jnp.concatenate([out[n]["bias"] for n in names], axis=0)}
+        return out
 
     return cast(params)
 

@@ -687,7 +687,8 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
 
     indexed = cache_memory and cache_steps
     # the flow's matmul weights cast to the compute dtype once, not at every step: same numbers
-    variables = {"params": {**params, "flow": loop_params(params["flow"], model.dtype)}}
+    variables = {"params": {**params, "flow": loop_params(params["flow"], model.dtype,
+                                                          bool(m.get("fused_qkv", False)))}}
     if indexed:
         step_mem = model.apply(variables, memory, step_times(steps),
                                method=PosAPolicy.flow_step_memory)

@@ -223,8 +223,12 @@ def fused_dense(module: nn.Module, names: Sequence[str], x: jax.Array, features,
         layer = nn.Dense if isinstance(features, int) else nn.DenseGeneral
         return [layer(features, dtype=dtype, name=n)(x) for n in names]
     params = module.variables["params"]
-    kernel = jnp.concatenate([params[n]["kernel"] for n in names], axis=1)
-    bias = jnp.concatenate([params[n]["bias"] for n in names], axis=0)
+    joined = params.get("+".join(names))  # laid side by side once, before a loop
+    if joined is not None:                # (models.flow.loop_params)
+        kernel, bias = joined["kernel"], joined["bias"]
+    else:
+        kernel = jnp.concatenate([params[n]["kernel"] for n in names], axis=1)
+        bias = jnp.concatenate([params[n]["bias"] for n in names], axis=0)
     x, kernel, bias = (t.astype(dtype) for t in (x, kernel, bias))
     y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ()))) + bias
     return jnp.split(y, len(names), axis=x.ndim - 1)
