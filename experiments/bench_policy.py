@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import time
 
 
@@ -23,6 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
+from experiments import hlo_kernels  # noqa: E402
 from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
@@ -73,30 +73,11 @@ def host_params(init_fn, *args, seed: int = 0):
     return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
-LAUNCHING = re.compile(r"=.*\b(fusion|custom-call|dot|convolution)\(")
-WHILE_BODY = re.compile(r"\bwhile\(.*\bbody=%?([\w.\-]+)")
-
-
 def kernel_counts(compiled) -> dict[str, int]:
-    """Kernel-launching instructions (fusions, library calls, unfused dots) of the compiled
-    HLO: ``entry`` for the entry computation, ``loop:<name>`` for each while-loop body the entry
-    runs (once per iteration; e.g. the flow's Euler steps). Fused computations are one kernel of
-    their caller, so their insides are not counted."""
-    counts, bodies, name, entry = {}, [], None, None
-    for line in compiled.as_text().splitlines():
-        if line and not line[0].isspace() and line.rstrip().endswith("{"):
-            name = line.split("(")[0].replace("ENTRY", "").strip().lstrip("%")
-            if line.startswith("ENTRY"):
-                entry = name
-            continue
-        if name and LAUNCHING.search(line):
-            counts[name] = counts.get(name, 0) + 1
-        m = WHILE_BODY.search(line) if name == entry else None
-        if m:
-            bodies.append(m.group(1))
-    out = {"entry": counts.get(entry, 0)}
-    out.update({f"loop:{b}": counts.get(b, 0) for b in bodies})
-    return out
+    """Kernel-launching instructions of the compiled HLO (``experiments.hlo_kernels``):
+    ``entry`` for the entry computation, ``loop:<name>`` for each while-loop body the entry
+    runs (once per iteration; e.g. the flow's Euler steps)."""
+    return hlo_kernels.kernel_counts(compiled.as_text())
 
 
 def _flops(stage) -> float:
