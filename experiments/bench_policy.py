@@ -22,11 +22,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import posa_jax  # noqa: E402,F401
-from experiments import hlo_kernels  # noqa: E402
 from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
-from posa_jax.profiling import op_names, profile_calls  # noqa: E402
+from posa_jax.profiling import kernel_counts as hlo_kernel_counts, op_names, \
+    profile_calls  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 from posa_jax.train import data_mesh, initial_state  # noqa: E402
@@ -74,10 +74,10 @@ def host_params(init_fn, *args, seed: int = 0):
 
 
 def kernel_counts(compiled) -> dict[str, int]:
-    """Kernel-launching instructions of the compiled HLO (``experiments.hlo_kernels``):
+    """Kernel-launching instructions of the compiled HLO (``profiling.kernel_counts``):
     ``entry`` for the entry computation, ``loop:<name>`` for each while-loop body the entry
     runs (once per iteration; e.g. the flow's Euler steps)."""
-    return hlo_kernels.kernel_counts(compiled.as_text())
+    return hlo_kernel_counts(compiled.as_text())
 
 
 def _flops(stage) -> float:

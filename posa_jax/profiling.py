@@ -172,3 +172,77 @@ def profile_calls(fn, calls: int = 10, top: int = 15,
         return dict(calls=calls, wall_ms_per_call=1e3 * wall / calls, device_planes=[])
     data = jax.profiler.ProfileData.from_file(files[0])
     return summarize(list(data.planes), calls, wall, top, op_names)
+
+
+# -- the kernels of a compiled program, read off its HLO text (no device needed) -------------
+_LAUNCHING = re.compile(r"=.*\b(fusion|custom-call|dot|convolution)\(")
+_WHILE_BODY = re.compile(r"\bwhile\(.*\bbody=%?([\w.\-]+)")
+_CALLED = re.compile(r"=.*(?<![-\w])call\(.*\bto_apply=%?([\w.\-]+)")
+_OP_NAME = re.compile(r'op_name="([^"]+)"')
+_TARGET = re.compile(r'custom_call_target="([^"]+)"')
+
+
+def hlo_computations(hlo_text: str) -> tuple[str | None, dict[str, list[str]]]:
+    """(the entry's name, every computation's instruction lines by name)."""
+    comps, name, entry = {}, None, None
+    for line in hlo_text.splitlines():
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):
+            name = line.split("(")[0].replace("ENTRY", "").strip().lstrip("%")
+            comps[name] = []
+            if line.startswith("ENTRY"):
+                entry = name
+        elif name:
+            comps[name].append(line)
+    return entry, comps
+
+
+def _inlined(comps: dict[str, list[str]], name: str) -> list[str]:
+    """A computation's lines with those of the computations it ``call``s (run once per run
+    of it; the CPU backend wraps a while loop in one) in their place."""
+    out = []
+    for line in comps.get(name, []):
+        m = _CALLED.search(line)
+        out.extend(_inlined(comps, m.group(1)) if m else [line])
+    return out
+
+
+def launched_kernels(hlo_text: str) -> dict[str, list[str]]:
+    """``entry`` and ``loop:<body>`` (each while loop's body the entry runs, once per
+    iteration: e.g. the flow's Euler steps) -> their kernel-launching instruction lines:
+    fusions, library calls, unfused dots and convolutions (a fusion's insides are one kernel
+    of its caller). {} for text without an ENTRY computation."""
+    entry, comps = hlo_computations(hlo_text)
+    if entry is None:
+        return {}
+    lines = _inlined(comps, entry)
+    bodies = [m.group(1) for m in map(_WHILE_BODY.search, lines) if m]
+    out = {"entry": lines}
+    out.update({f"loop:{b}": _inlined(comps, b) for b in bodies})
+    return {k: [ln for ln in v if _LAUNCHING.search(ln)] for k, v in out.items()}
+
+
+def kernel_counts(hlo_text: str) -> dict[str, int]:
+    """``entry`` / ``loop:<body>`` -> the kernels each launches (``launched_kernels``)."""
+    return {k: len(v) for k, v in launched_kernels(hlo_text).items()}
+
+
+def instruction_kind(line: str) -> str:
+    """An HLO instruction line -> its kind: the instruction's name without its number
+    ('loop_add_fusion'), or 'custom-call <target>'."""
+    target = _TARGET.search(line)
+    if target:
+        return f"custom-call {target.group(1)}"
+    return _op_kind(line.split("=")[0].strip().removeprefix("ROOT").strip().lstrip("%"))
+
+
+def kernel_breakdown(hlo_text: str, depth: int = 3, top: int = 20) -> dict:
+    """Per computation of ``launched_kernels``: its kernel count, and the ``top`` kinds and
+    scopes (``scope`` of the ``op_name``, ``depth`` modules deep, with the op) by count."""
+    out = {}
+    for comp, lines in launched_kernels(hlo_text).items():
+        kinds = collections.Counter(map(instruction_kind, lines))
+        scopes = collections.Counter(scope(m.group(1), depth, True) if m else "none"
+                                     for m in map(_OP_NAME.search, lines))
+        out[comp] = dict(kernels=len(lines), by_kind=dict(kinds.most_common(top)),
+                         by_scope=dict(scopes.most_common(top)))
+    return out

@@ -321,31 +321,3 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     with pytest.raises(SystemExit, match=r"already holds variant\(s\) \['uniform'\]"):
         R.main(new("uniform", "3"))
 
-
-def test_hlo_kernels_counts_the_entry_and_each_loop_body():
-    """``experiments.hlo_kernels`` on a program compiled here: the loop's body is read apart
-    from the entry, its dot counted by kind and by the scope its ``op_name`` names; text
-    without an ENTRY gives nothing."""
-    import flax.linen as nn
-    import jax
-    import jax.numpy as jnp
-
-    from experiments import hlo_kernels
-
-    class Net(nn.Module):
-        @nn.compact
-        def __call__(self, x):
-            return nn.Dense(8, name="proj")(x)
-
-    net = Net()
-    params = net.init(jax.random.key(0), jnp.ones((4, 8)))
-    step = lambda i, y: jnp.tanh(net.apply(params, y)) * 2.0  # noqa: E731
-    text = jax.jit(lambda x: jax.lax.fori_loop(0, 50, step, jnp.sin(x) @ x.T @ x)).lower(
-        jnp.ones((4, 8))).compile().as_text()
-    counts = hlo_kernels.kernel_counts(text)
-    loops = [k for k in counts if k.startswith("loop:")]
-    assert counts["entry"] >= 1 and len(loops) == 1 and counts[loops[0]] >= 1
-    body = hlo_kernels.breakdown(text)[loops[0]]
-    assert body["kernels"] == counts[loops[0]]
-    assert any("proj" in s for s in body["by_scope"]), body["by_scope"]
-    assert hlo_kernels.kernel_counts("not hlo") == {}

@@ -1,10 +1,12 @@
-"""posa_jax.profiling: the kernel totals of a profile, summed by op, by kernel and by class."""
+"""posa_jax.profiling: the kernel totals of a profile, summed by op, by kernel and by class;
+a compiled program's kernels read off its HLO."""
 
 from types import SimpleNamespace as NS
 
 import jax.numpy as jnp
 
-from posa_jax.profiling import kernel_class, profile_calls, summarize
+from posa_jax.profiling import kernel_breakdown, kernel_class, kernel_counts, profile_calls, \
+    summarize
 
 
 def _event(name, ns, hlo_op=None):
@@ -114,3 +116,29 @@ def test_hlo_traffic_sums_the_bytes_each_instruction_writes_by_scope():
     assert {"fwd wide", "bwd wide", "fwd narrow"} <= set(got)
     assert got["fwd wide"] >= 64 * 256 * 4 / 1e9   # the [64, 256] float32 activation at least
     assert abs(sum(got.values()) - out["total_gb"]) < 1e-12
+
+
+def test_kernel_counts_read_the_entry_and_each_loop_body():
+    """``kernel_counts`` / ``kernel_breakdown`` on a program compiled here: the loop's body is
+    read apart from the entry (the CPU wraps the loop in a call), its kernels counted by kind
+    and by the scope their ``op_name`` names; text without an ENTRY gives nothing."""
+    import flax.linen as nn
+    import jax
+
+    class Net(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return nn.Dense(8, name="proj")(x)
+
+    net = Net()
+    params = net.init(jax.random.key(0), jnp.ones((4, 8)))
+    step = lambda i, y: jnp.tanh(net.apply(params, y)) * 2.0  # noqa: E731
+    text = jax.jit(lambda x: jax.lax.fori_loop(0, 50, step, jnp.sin(x) @ x.T @ x)).lower(
+        jnp.ones((4, 8))).compile().as_text()
+    counts = kernel_counts(text)
+    loops = [k for k in counts if k.startswith("loop:")]
+    assert counts["entry"] >= 1 and len(loops) == 1 and counts[loops[0]] >= 1
+    body = kernel_breakdown(text)[loops[0]]
+    assert body["kernels"] == counts[loops[0]]
+    assert any("proj" in s for s in body["by_scope"]), body["by_scope"]
+    assert kernel_counts("not hlo") == {}
