@@ -5,13 +5,14 @@
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_call.sh
 #
-# Parts (PARTS, default "P C L S"; about 575 s in all):
-#   P. bench_policy: call1, call1_qkv, train at batch 64 (TP s, default 210), the calls' HLO kept;
+# Parts (PARTS, default "P C L S"; about 590 s in all):
+#   P. bench_policy: the encoders beside transformers' PyTorch ones, call1, the train step at
+#      batch 64, call1_qkv (TP s, default 250), the calls' HLO kept;
 #   C. call1_qkv with --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL: the Euler loop
-#      itself in the CUDA graph (TC, 90);
+#      itself in the CUDA graph (TC, 80);
 #   L. call1_qkv on cuBLASLt, Triton's GEMMs off: the bias adds in the GEMMs' epilogues
-#      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 90);
-#   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 170).
+#      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 80);
+#   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 150).
 set -uo pipefail
 : "${OUT:?set OUT}"
 cd "$(dirname "$0")/.."
@@ -26,15 +27,15 @@ part() {  # name, limit, command...
   echo "[gpu_call] $name rc $? at $(( SECONDS - s )) s"
   grep -E "policy call|train step|samples/s|error|Error" "$OUT/$name.log" | tail -n 12
 }
-want P && part P_policy "${TP:-210}" python -m experiments.bench_policy \
-  --only call1,call1_qkv,train --train-batches 64 --hlo_dir "$OUT/hlo" \
+want P && part P_policy "${TP:-250}" python -m experiments.bench_policy \
+  --only encoders,call1,train,call1_qkv --train-batches 64 --hlo_dir "$OUT/hlo" \
   --out "$OUT/bench_policy.json"
 want C && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-  part C_policy_cmdbuf "${TC:-90}" python -m experiments.bench_policy --only call1_qkv \
+  part C_policy_cmdbuf "${TC:-80}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cmdbuf.json"
 want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true" \
-  part L_policy_cublaslt "${TL:-90}" python -m experiments.bench_policy --only call1_qkv \
+  part L_policy_cublaslt "${TL:-80}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cublaslt.json"
-want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-170}" \
-  part S_step "$(( ${TS:-170} + 20 ))" bash experiments/gpu_step.sh
+want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-150}" \
+  part S_step "$(( ${TS:-150} + 15 ))" bash experiments/gpu_step.sh
 echo "[gpu_call] done at $(( SECONDS - s )) s"
