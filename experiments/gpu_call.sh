@@ -13,6 +13,7 @@
 #   L. call1_qkv on cuBLASLt, Triton's GEMMs off: the bias adds in the GEMMs' epilogues
 #      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 80);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 150).
+# BENCH_ARGS: more bench_policy arguments (a dry run on a CPU: PARTS="P C L" BENCH_ARGS=--quick).
 set -uo pipefail
 : "${OUT:?set OUT}"
 cd "$(dirname "$0")/.."
@@ -29,13 +30,13 @@ part() {  # name, limit, command...
 }
 want P && part P_policy "${TP:-250}" python -m experiments.bench_policy \
   --only encoders,call1,train,call1_qkv --train-batches 64 --hlo_dir "$OUT/hlo" \
-  --out "$OUT/bench_policy.json"
+  --out "$OUT/bench_policy.json" ${BENCH_ARGS:-}
 want C && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
   part C_policy_cmdbuf "${TC:-80}" python -m experiments.bench_policy --only call1_qkv \
-  --out "$OUT/bench_policy_cmdbuf.json"
+  --out "$OUT/bench_policy_cmdbuf.json" ${BENCH_ARGS:-}
 want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true" \
   part L_policy_cublaslt "${TL:-80}" python -m experiments.bench_policy --only call1_qkv \
-  --out "$OUT/bench_policy_cublaslt.json"
+  --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
 want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-150}" \
   part S_step "$(( ${TS:-150} + 15 ))" bash experiments/gpu_step.sh
 echo "[gpu_call] done at $(( SECONDS - s )) s"
