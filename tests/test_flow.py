@@ -150,7 +150,7 @@ def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
     """``loop_params``: the Dense weights and action positions in bfloat16, the head and the
     LayerNorms in float32 (with ``fused``, the self-attentions' q, k, v laid side by side too),
     and a bfloat16 flow (adaLN, both caches' paths) computes the same velocity from them, bit
-    for bit."""
+    for bit (and not from every leaf in bfloat16)."""
     model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=2, num_heads=4,
                             adaln=True, global_tokens=2, dtype=jnp.bfloat16, fused_qkv=fused)
     rng = np.random.default_rng(4)
@@ -173,6 +173,9 @@ def test_loop_params_give_the_same_velocity_bit_for_bit(fused):
     assert loop_params(params, jnp.float32) is params
     velocity = jax.jit(lambda p: model.apply({"params": p}, x, tau, obs))
     np.testing.assert_array_equal(velocity(cast), velocity(params))
+    # the LayerNorms' float32 matters: every leaf in bfloat16 moves the velocity
+    every = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
+    assert not np.array_equal(velocity(every), velocity(params))
     # fused: the q, k, v weights read side by side, not concatenated at each call
     joins = lambda p: str(jax.make_jaxpr(  # noqa: E731
         lambda q: model.apply({"params": q}, x, tau, obs))(p)).count("concatenate")
