@@ -7,12 +7,12 @@
 #
 # Parts (PARTS, default "P C L S"; about 590 s in all):
 #   P. bench_policy: the encoders beside transformers' PyTorch ones, call1, the train step at
-#      batch 64, call1_qkv (TP s, default 250), the calls' HLO kept;
+#      batch 64, call1_qkv, the train step at 128 (TP s, default 290), the calls' HLO kept;
 #   C. call1_qkv with --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL: the Euler loop
-#      itself in the CUDA graph (TC, 80);
+#      itself in the CUDA graph (TC, 70);
 #   L. call1_qkv on cuBLASLt, Triton's GEMMs off: the bias adds in the GEMMs' epilogues
-#      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 80);
-#   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 150).
+#      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 70);
+#   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135).
 # BENCH_ARGS: more bench_policy arguments (a dry run on a CPU: PARTS="P C L" BENCH_ARGS=--quick).
 set -uo pipefail
 : "${OUT:?set OUT}"
@@ -28,15 +28,15 @@ part() {  # name, limit, command...
   echo "[gpu_call] $name rc $? at $(( SECONDS - s )) s"
   grep -E "policy call|train step|samples/s|error|Error" "$OUT/$name.log" | tail -n 12
 }
-want P && part P_policy "${TP:-250}" python -m experiments.bench_policy \
-  --only encoders,call1,train,call1_qkv --train-batches 64 --hlo_dir "$OUT/hlo" \
+want P && part P_policy "${TP:-290}" python -m experiments.bench_policy \
+  --only encoders,call1,train,call1_qkv,train_rest --train-batches 64,128 --hlo_dir "$OUT/hlo" \
   --out "$OUT/bench_policy.json" ${BENCH_ARGS:-}
 want C && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-  part C_policy_cmdbuf "${TC:-80}" python -m experiments.bench_policy --only call1_qkv \
+  part C_policy_cmdbuf "${TC:-70}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cmdbuf.json" ${BENCH_ARGS:-}
 want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true" \
-  part L_policy_cublaslt "${TL:-80}" python -m experiments.bench_policy --only call1_qkv \
+  part L_policy_cublaslt "${TL:-70}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
-want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-150}" \
-  part S_step "$(( ${TS:-150} + 15 ))" bash experiments/gpu_step.sh
+want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-135}" \
+  part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
 echo "[gpu_call] done at $(( SECONDS - s )) s"
