@@ -45,7 +45,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import attend, fused_dense, resolve_impl, scan_blocks
+from posa_jax.models.vit import attend, fused_dense, joined_dense, resolve_impl, scan_blocks
 
 
 def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
@@ -329,9 +329,7 @@ def loop_params(params: dict, dtype, fused: bool = False) -> dict:
                for k, v in tree.items()}
         if fused and name == "self_attn":
             names = ("query", "key", "value")
-            out["+".join(names)] = {
-                "kernel": jnp.concatenate([out[n]["kernel"] for n in names], axis=1),
-                "bias": jnp.concatenate([out[n]["bias"] for n in names], axis=0)}
+            out["+".join(names)] = joined_dense(out, names)
         return out
 
     return cast(params)

@@ -212,6 +212,13 @@ def run_blocks(parent: nn.Module, make_block, depth: int, x: jax.Array, scan: bo
     return x
 
 
+def joined_dense(params, names: Sequence[str]) -> dict:
+    """The Dense layers ``names`` of ``params`` as one: their kernels side by side along the
+    first feature axis, their biases end to end (``fused_dense``'s matmul)."""
+    return {"kernel": jnp.concatenate([params[n]["kernel"] for n in names], axis=1),
+            "bias": jnp.concatenate([params[n]["bias"] for n in names], axis=0)}
+
+
 def fused_dense(module: nn.Module, names: Sequence[str], x: jax.Array, features, dtype,
                 fused: bool) -> list[jax.Array]:
     """``x`` through the biased ``nn.DenseGeneral(features)`` layers ``names`` of ``module``:
@@ -223,12 +230,9 @@ def fused_dense(module: nn.Module, names: Sequence[str], x: jax.Array, features,
         layer = nn.Dense if isinstance(features, int) else nn.DenseGeneral
         return [layer(features, dtype=dtype, name=n)(x) for n in names]
     params = module.variables["params"]
-    joined = params.get("+".join(names))  # laid side by side once, before a loop
-    if joined is not None:                # (models.flow.loop_params)
-        kernel, bias = joined["kernel"], joined["bias"]
-    else:
-        kernel = jnp.concatenate([params[n]["kernel"] for n in names], axis=1)
-        bias = jnp.concatenate([params[n]["bias"] for n in names], axis=0)
+    # laid side by side once, before a loop (models.flow.loop_params), or here
+    joined = params.get("+".join(names)) or joined_dense(params, names)
+    kernel, bias = joined["kernel"], joined["bias"]
     x, kernel, bias = (t.astype(dtype) for t in (x, kernel, bias))
     y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ()))) + bias
     return jnp.split(y, len(names), axis=x.ndim - 1)
