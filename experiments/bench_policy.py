@@ -25,8 +25,7 @@ import posa_jax  # noqa: E402,F401
 from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
-from posa_jax.profiling import kernel_counts as hlo_kernel_counts, op_names, \
-    profile_calls  # noqa: E402
+from posa_jax.profiling import kernel_counts, op_names, profile_calls  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 from posa_jax.train import data_mesh, initial_state  # noqa: E402
@@ -73,27 +72,22 @@ def host_params(init_fn, *args, seed: int = 0):
     return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
-def kernel_counts(compiled) -> dict[str, int]:
-    """Kernel-launching instructions of the compiled HLO (``profiling.kernel_counts``):
-    ``entry`` for the entry computation, ``loop:<name>`` for each while-loop body the entry
-    runs (once per iteration; e.g. the flow's Euler steps)."""
-    return hlo_kernel_counts(compiled.as_text())
-
-
 def _flops(stage) -> float:
     cost = stage.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return float(cost.get("flops", 0.0)) if cost else 0.0
 
 
-def program_stats(lowered, compiled, seconds: float) -> dict:
+def program_stats(lowered, compiled, hlo: str, seconds: float) -> dict:
     """FLOPs of one call as XLA counts them on the program before its GPU passes (``flops``;
     the compiled program's own count, ``compiled_flops``, leaves out the dots that became
-    library calls), the achieved rate at ``seconds`` per call, and the kernel counts."""
+    library calls), the achieved rate at ``seconds`` per call, and the kernel counts of its
+    HLO text ``hlo`` (``profiling.kernel_counts``: ``entry``, and ``loop:<name>`` for each
+    while-loop body the entry runs, e.g. the flow's Euler steps)."""
     flops = _flops(lowered)
     return dict(flops=flops, compiled_flops=_flops(compiled),
                 achieved_tflops=flops / seconds / 1e12 if flops else None,
-                kernels=kernel_counts(compiled))
+                kernels=kernel_counts(hlo))
 
 
 def timed(fn, *args, repeats=30, warmup=3):
@@ -131,7 +125,8 @@ def bench_encoders(config, attention_impl, repeats):
         med, p90 = timed(compiled, pc, pd, x, repeats=repeats)
         out[f"jax_{dtype_name}_ms"] = 1e3 * med
         out[f"jax_{dtype_name}_p90_ms"] = 1e3 * p90
-        out[f"jax_{dtype_name}_program"] = program_stats(lowered, compiled, med)
+        out[f"jax_{dtype_name}_program"] = program_stats(lowered, compiled,
+                                                         compiled.as_text(), med)
         log(f"encoders {dtype_name}: {1e3 * med:.2f} ms")
     return out
 
@@ -274,15 +269,16 @@ def main():
         name = (f"batch{b}" + ("_unrolled" if unroll else "") + ("" if cache else "_nocache")
                 + ("_qkv" if fused else "") + ("" if steps or not cache else "_nostep"))
         log(f"policy call {name}: compiled")
+        hlo = compiled.as_text()
         if args.hlo_dir:
             os.makedirs(args.hlo_dir, exist_ok=True)
             with open(os.path.join(args.hlo_dir, f"{name}.hlo.txt"), "w") as f:
-                f.write(compiled.as_text())
+                f.write(hlo)
         meta = dict(flow_steps=config.loss.flow_steps, unrolled=unroll, memory_cache=cache,
                     step_cache=cache and steps)
         if args.compile_only:
             res["policy_call"][name] = dict(meta, fused_qkv=fused, batch=b,
-                                            kernels=kernel_counts(compiled))
+                                            kernels=kernel_counts(hlo))
             log(f"policy call {name}: kernels {res['policy_call'][name]['kernels']}")
             return
         # timed through the jit, as a caller calls it: on an H100 the AOT object's own calls
@@ -292,10 +288,10 @@ def main():
         # where the call's time goes: its kernels' summed time against the wall (the calls
         # are queued back to back here, so the wall is the rate's, not the latency's)
         profile = profile_calls(lambda: call(params, obs, jax.random.key(1)), calls=10,
-                                op_names=op_names(compiled.as_text()))
+                                op_names=op_names(hlo))
         res["policy_call"][name] = dict(median_ms=1e3 * med, p90_ms=1e3 * p90,
                                         aot_object_median_ms=1e3 * aot_med, **meta,
-                                        program=program_stats(lowered, compiled, med),
+                                        program=program_stats(lowered, compiled, hlo, med),
                                         profile=profile)
         log_profile(f"policy call {name}", profile, 2, 10, " a call")
         log(f"policy call {name}: {1e3 * med:.2f} ms (p90 {1e3 * p90:.2f}); through the AOT "
@@ -321,7 +317,8 @@ def main():
             jax.block_until_ready(metrics["loss"])
             ts.append(time.perf_counter() - t0)
         med = float(np.median(ts))
-        prog = program_stats(lowered, compiled, med)
+        hlo = compiled.as_text()
+        prog = program_stats(lowered, compiled, hlo, med)
         holder = [state]
 
         def one_step():  # the donated state carried from call to call
@@ -329,7 +326,7 @@ def main():
             return m["loss"]
 
         # where the step's time goes, by kernel class and model scope
-        profile = profile_calls(one_step, calls=3, op_names=op_names(compiled.as_text()))
+        profile = profile_calls(one_step, calls=3, op_names=op_names(hlo))
         entry = dict(step_ms=1e3 * med, samples_per_s=b / med, images_per_s=2 * b / med,
                      flops_per_step=prog["flops"], compiled_flops=prog["compiled_flops"],
                      peak_bytes=peak_bytes(), kernels=prog["kernels"], profile=profile)
