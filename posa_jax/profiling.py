@@ -178,7 +178,6 @@ def profile_calls(fn, calls: int = 10, top: int = 15,
 _LAUNCHING = re.compile(r"=.*\b(fusion|custom-call|dot|convolution)\(")
 _WHILE_BODY = re.compile(r"\bwhile\(.*\bbody=%?([\w.\-]+)")
 _CALLED = re.compile(r"=.*(?<![-\w])call\(.*\bto_apply=%?([\w.\-]+)")
-_OP_NAME = re.compile(r'op_name="([^"]+)"')
 _TARGET = re.compile(r'custom_call_target="([^"]+)"')
 
 
@@ -241,8 +240,8 @@ def kernel_breakdown(hlo_text: str, depth: int = 3, top: int = 20) -> dict:
     out = {}
     for comp, lines in launched_kernels(hlo_text).items():
         kinds = collections.Counter(map(instruction_kind, lines))
-        scopes = collections.Counter(scope(m.group(1), depth, True) if m else "none"
-                                     for m in map(_OP_NAME.search, lines))
+        scopes = collections.Counter(scope(m.group(2), depth, True) if m and m.group(2)
+                                     else "none" for m in map(_INSTRUCTION.match, lines))
         out[comp] = dict(kernels=len(lines), by_kind=dict(kinds.most_common(top)),
                          by_scope=dict(scopes.most_common(top)))
     return out

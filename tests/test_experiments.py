@@ -320,4 +320,3 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     assert "against posa" in (tmp_path / "res" / "rob2.md").read_text()
     with pytest.raises(SystemExit, match=r"already holds variant\(s\) \['uniform'\]"):
         R.main(new("uniform", "3"))
-

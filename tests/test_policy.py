@@ -587,8 +587,8 @@ def test_one_text_pass_serves_the_instruction_and_the_end_query(tiny):
     for key in ("f_x", "f_e", "anchor_logits", "refined"):
         np.testing.assert_allclose(one[key], two[key], rtol=1e-5, atol=1e-5, err_msg=key)
     dots = lambda joint: str(jax.make_jaxpr(  # noqa: E731
-        lambda p, i, t: model.apply({"params": p}, i, t, method=enc(joint)))(*[
-            a for a in (params, *args[1:])])).count("dot_general")
+        lambda p, i, t: model.apply({"params": p}, i, t, method=enc(joint)))(
+            params, *args[1:])).count("dot_general")
     depth = config.model.text.depth
     assert dots(False) - dots(True) >= 4 * depth, "the end query still has its own text pass"
 
