@@ -44,7 +44,7 @@ def _op_kind(name: str) -> str:
 _CLASSES = (
     ("attention", r"flash|fmha|attention|sdpa"),
     ("convolution", r"conv(?!ert)|implicit_gemm"),
-    ("matmul", r"gemm|cutlass|xmma|cublas|dot|matmul|triton_gemm"),
+    ("matmul", r"gemm|cutlass|xmma|cublas|nvjet|dot|matmul|triton_gemm"),  # nvjet: cuBLAS, sm90
     ("reduction", r"reduce|reduction|scatter|sort|argmax|cub::"),
     ("copy", r"copy|memcpy|memset|transpose|concatenate|dynamic_update_slice|pad"),
     ("elementwise", r"loop_|fusion|select|convert|broadcast|add|multiply"),

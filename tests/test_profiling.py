@@ -38,6 +38,7 @@ def test_kernel_classes():
     assert kernel_class("cudnn_flash_fprop_sm90") == "attention"
     assert kernel_class("cudnn-conv-bw-filter") == "convolution"
     assert kernel_class("gemm_fusion_dot") == "matmul"
+    assert kernel_class("nvjet_sm90_tst_128x160_64x5_2x1_v_bz_TNT") == "matmul"
     assert kernel_class("loop_convert_transpose_fusion") == "copy"
     assert kernel_class("loop_multiply_fusion") == "elementwise"
     assert kernel_class("triangular-solve") == "other"
