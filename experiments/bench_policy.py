@@ -206,6 +206,10 @@ def main():
                     help=f"comma-separated subset of {','.join(ATTENTION_MODULES)}; the others "
                     "keep XLA's attention")
     ap.add_argument("--train-batches", default="64,16", help="train-step batch sizes")
+    # the kernels outside the model's scopes (the per-leaf update and grad norm, the losses)
+    # were 2,163 of the paper train step's 6,950 at batch 64, 9.2 of its 111 ms (H100, 5f7d03d)
+    ap.add_argument("--flat", action="store_true", help="the train step with the flat "
+                    "optimizer (config.optim.flat)")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--compile_only", action="store_true", help="the policy calls compiled and "
                     "their kernels counted, not timed (e.g. the paper config on a CPU)")
@@ -219,6 +223,7 @@ def main():
     repeats = 5 if args.quick else args.repeats
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
+    config.optim.flat = bool(args.flat)
     impl = "xla" if args.quick else args.attention
     cudnn_modules = [m for m in args.attention_modules.split(",") if m]
     if set(cudnn_modules) - set(ATTENTION_MODULES):
@@ -228,7 +233,7 @@ def main():
         config.model[name].attention_impl = impl
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
-               compile_only=bool(args.compile_only),
+               compile_only=bool(args.compile_only), optim_flat=bool(args.flat),
                attention_modules=cudnn_modules,
                batch_images_per_sample=2)
     print(json.dumps(res), flush=True)

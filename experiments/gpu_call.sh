@@ -12,7 +12,12 @@
 #      itself in the CUDA graph (TC, 70);
 #   L. call1_qkv on cuBLASLt, Triton's GEMMs off: the bias adds in the GEMMs' epilogues
 #      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 70);
+#   A. call1_qkv with cuDNN attention in the ViTs only (the default, the baseline), then also
+#      in the flow, then also in the text tower: the padding is now to an even length, not 64
+#      as when all four were slower (3a6611e) (TA s each, default 60);
+#   F. the train step at batch 64 with the flat optimizer (bench_policy --flat) (TF, 170);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135).
+# Everything under OUT goes back as one archive, gpu_call.tgz (a call returns at most 8 files).
 # BENCH_ARGS: more bench_policy arguments (a dry run on a CPU: PARTS="P C L" BENCH_ARGS=--quick).
 set -uo pipefail
 : "${OUT:?set OUT}"
@@ -37,6 +42,15 @@ want C && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+W
 want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true" \
   part L_policy_cublaslt "${TL:-70}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
+if want A; then
+  for m in clip_vision,dino clip_vision,dino,flow clip_vision,dino,text,flow; do
+    part "A_call_${m//,/_}" "${TA:-60}" python -m experiments.bench_policy --only call1_qkv \
+      --attention_modules "$m" --out "$OUT/bench_policy_call_${m//,/_}.json" ${BENCH_ARGS:-}
+  done
+fi
+want F && part F_train_flat "${TF:-170}" python -m experiments.bench_policy --only train \
+  --train-batches 64 --flat --out "$OUT/bench_policy_train_flat.json" ${BENCH_ARGS:-}
 want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-135}" \
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
+tar czf /tmp/gpu_call.tgz -C "$OUT" . && rm -rf "${OUT:?}"/* && mv /tmp/gpu_call.tgz "$OUT/"
 echo "[gpu_call] done at $(( SECONDS - s )) s"
