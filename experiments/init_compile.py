@@ -1,6 +1,6 @@
 """What the parameter init's program costs to compile, and what it is made of.
 
-    python -m experiments.init_compile --configs tiny,sim_grasp \
+    python -m experiments.init_compile --configs tiny,sim_grasp [--prng rbg] [--eager] \
         [--out experiments/results/init_compile_cpu.json]
 
 For each config (a file under ``configs/``): the init program that ``posa_jax.train`` runs
@@ -8,7 +8,10 @@ For each config (a file under ``configs/``): the init program that ``posa_jax.tr
 and compiled with each phase timed, then ``jax.eval_shape`` of the same function (the
 shapes alone). It counts the lowered program's threefry calls (``_threefry_fold_in``,
 ``_threefry_split``, ``threefry2x32``: one per parameter and more, XLA inlines each one),
-the optimised program's instructions, and its most frequent opcodes.
+the optimised program's instructions, and its most frequent opcodes. ``--prng``: JAX's
+default PRNG implementation for the run (``rbg``: XLA's RngBitGenerator, other values). With
+``--eager`` the same init also runs op by op (no jit), twice: the first run's time is its
+per-op compiles.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ THREEFRY = re.compile(r"call @(_threefry_fold_in|_threefry_split|threefry2x32)\w
 OPCODE = re.compile(r"= \S+ ([a-z][\w-]*)\(")
 
 
-def measure(name: str) -> dict:
+def measure(name: str, eager: bool = False) -> dict:
     from posa_jax import train as train_lib
+    from posa_jax.models import policy as policy_lib
     from posa_jax.tokenizer import make_tokenizer
     config = load_config_file(os.path.join(ROOT, "configs", f"{name}.py"))
     model = train_lib.build_model(config, make_tokenizer(config))
@@ -48,12 +52,18 @@ def measure(name: str) -> dict:
     t4 = time.perf_counter()
     jax.eval_shape(program, key)
     t5 = time.perf_counter()
+    runs = {}
+    if eager:  # the init op by op: every primitive compiles on its own, once per shape
+        for run in ("eager_first_s", "eager_second_s"):
+            t = time.perf_counter()
+            jax.block_until_ready(policy_lib.init_params(model, jax.random.wrap_key_data(key)))
+            runs[run] = time.perf_counter() - t
     optimised = compiled.as_text()
     calls = collections.Counter(m.group(1) for m in THREEFRY.finditer(lowered.as_text()))
     ops = collections.Counter(OPCODE.findall(optimised))
     return dict(parameters=int(sum(x.size for x in jax.tree.leaves(params))),
                 leaves=len(jax.tree.leaves(params)), trace_s=t1 - t0, lower_s=t2 - t1,
-                compile_s=t3 - t2, run_s=t4 - t3, eval_shape_s=t5 - t4,
+                compile_s=t3 - t2, run_s=t4 - t3, eval_shape_s=t5 - t4, **runs,
                 threefry_calls=dict(calls), optimised_instructions=sum(ops.values()),
                 top_opcodes=dict(ops.most_common(12)))
 
@@ -61,15 +71,21 @@ def measure(name: str) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--configs", default="tiny,sim_grasp")
+    ap.add_argument("--prng", default="", help="jax_default_prng_impl for the run")
+    ap.add_argument("--eager", action="store_true", help="also run the init op by op")
     ap.add_argument("--out", default="experiments/results/init_compile_cpu.json")
     args = ap.parse_args()
-    res = dict(provenance(), configs={})
+    if args.prng:
+        jax.config.update("jax_default_prng_impl", args.prng)
+    res = dict(provenance(), prng=jax.config.jax_default_prng_impl, configs={})
     for name in [c for c in args.configs.split(",") if c]:
-        res["configs"][name] = r = measure(name)
+        res["configs"][name] = r = measure(name, args.eager)
         print(f"[init_compile] {name}: {r['parameters']:,} parameters in {r['leaves']} leaves; "
               f"trace {r['trace_s']:.1f} s, lower {r['lower_s']:.1f} s, compile "
               f"{r['compile_s']:.1f} s; {r['optimised_instructions']:,} instructions; "
-              f"threefry calls {r['threefry_calls']}", flush=True)
+              f"threefry calls {r['threefry_calls']}"
+              + (f"; eager {r['eager_first_s']:.1f} s, again {r['eager_second_s']:.1f} s"
+                 if args.eager else ""), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
