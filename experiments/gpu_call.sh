@@ -14,9 +14,12 @@
 #      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 70);
 #   A. call1_qkv with cuDNN attention in the ViTs only (the default, the baseline), then also
 #      in the flow, then also in the text tower: the padding is now to an even length, not 64
-#      as when all four were slower (3a6611e) (TA s each, default 60);
+#      as when all four were slower (3a6611e) (TA s each, default 50);
 #   F. the train step at batch 64 with the flat optimizer (bench_policy --flat) (TF, 170);
-#   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135).
+#   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
+#   W. the cold start (bench_startup, sim_grasp at 256, init on the host) with XLA's command
+#      buffers off: whether the 5.1 s between the step's compile and its first result (at
+#      5f7d03d) is the CUDA graphs' capture at the first run (TW, 110).
 # Everything under OUT goes back as one archive, gpu_call.tgz (a call returns at most 8 files).
 # BENCH_ARGS: more bench_policy arguments (a dry run on a CPU: PARTS="P C L" BENCH_ARGS=--quick).
 set -uo pipefail
@@ -31,7 +34,7 @@ part() {  # name, limit, command...
   local name=$1 limit=$2; shift 2
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
   echo "[gpu_call] $name rc $? at $(( SECONDS - s )) s"
-  grep -E "policy call|train step|samples/s|error|Error" "$OUT/$name.log" | tail -n 12
+  grep -E "policy call|train step|samples/s|first step|error|Error" "$OUT/$name.log" | tail -n 12
 }
 want P && part P_policy "${TP:-290}" python -m experiments.bench_policy \
   --only encoders,call1,train,call1_qkv,train_rest --train-batches 64,128 --hlo_dir "$OUT/hlo" \
@@ -44,7 +47,7 @@ want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false
   --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
 if want A; then
   for m in clip_vision,dino clip_vision,dino,flow clip_vision,dino,text,flow; do
-    part "A_call_${m//,/_}" "${TA:-60}" python -m experiments.bench_policy --only call1_qkv \
+    part "A_call_${m//,/_}" "${TA:-50}" python -m experiments.bench_policy --only call1_qkv \
       --attention_modules "$m" --out "$OUT/bench_policy_call_${m//,/_}.json" ${BENCH_ARGS:-}
   done
 fi
@@ -52,5 +55,9 @@ want F && part F_train_flat "${TF:-170}" python -m experiments.bench_policy --on
   --train-batches 64 --flat --out "$OUT/bench_policy_train_flat.json" ${BENCH_ARGS:-}
 want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-135}" \
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
+want W && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=" \
+  part W_startup_nocmdbuf "${TW:-110}" python -m experiments.bench_startup \
+  --config configs/sim_grasp.py --config.train.init_on_host=True \
+  --config.train.batch_size=256 --runs 1 --out "$OUT/bench_startup_nocmdbuf.json"
 tar czf /tmp/gpu_call.tgz -C "$OUT" . && rm -rf "${OUT:?}"/* && mv /tmp/gpu_call.tgz "$OUT/"
 echo "[gpu_call] done at $(( SECONDS - s )) s"
