@@ -9,7 +9,7 @@ and compiled with each phase timed, then ``jax.eval_shape`` of the same function
 shapes alone). It counts the lowered program's threefry calls (``_threefry_fold_in``,
 ``_threefry_split``, ``threefry2x32``: one per parameter and more, XLA inlines each one),
 the optimised program's instructions, and its most frequent opcodes. ``--prng``: JAX's
-default PRNG implementation for the run (``rbg``: XLA's RngBitGenerator, other values). With
+default PRNG implementation for the run (e.g. ``rbg``, XLA's RngBitGenerator). With
 ``--eager`` the same init also runs op by op (no jit), twice: the first run's time is its
 per-op compiles.
 """
