@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# One device call (issue 30): the paper call and train step, the call with XLA's loops in
-# command buffers, and the sim_grasp step with cuDNN in all four attentions, each part under
-# its own time limit, logs and JSON under $OUT.
+# One device call (issue 30) in parts: the paper call and train step under XLA's options, the
+# sim_grasp step and its cold start, each part under its own time limit, logs and JSON under
+# $OUT.
 #
 #   source scripts/device_env.sh && OUT=/tmp/out bash experiments/gpu_call.sh
 #
@@ -17,9 +17,14 @@
 #      as when all four were slower (3a6611e) (TA s each, default 50);
 #   F. the train step at batch 64 with the flat optimizer (bench_policy --flat) (TF, 170);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
-#   W. the cold start (bench_startup, sim_grasp at 256, init on the host) with XLA's command
-#      buffers off: whether the 5.1 s between the step's compile and its first result (at
-#      5f7d03d) is the CUDA graphs' capture at the first run (TW, 110).
+#   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
+#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 110);
+#   W. B with XLA's command buffers off: whether the 5.1 s between the step's compile and its
+#      first result (at 5f7d03d) is the CUDA graphs' capture at the first run (TW);
+#   T. B with --xla_gpu_enable_llvm_module_compilation_parallelism=true: the LLVM modules
+#      compiled on several threads (one thread when it is off, XLA's help says); the step's
+#      compile is the cold start's critical path (TW).
+#   STARTUP_CONFIG: B, W and T's config (a dry run on a CPU: configs/tiny.py).
 # Everything under OUT goes back as one archive, gpu_call.tgz (a call returns at most 8 files).
 # BENCH_ARGS: more bench_policy arguments (a dry run on a CPU: PARTS="P C L" BENCH_ARGS=--quick).
 set -uo pipefail
@@ -55,9 +60,15 @@ want F && part F_train_flat "${TF:-170}" python -m experiments.bench_policy --on
   --train-batches 64 --flat --out "$OUT/bench_policy_train_flat.json" ${BENCH_ARGS:-}
 want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-135}" \
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
-want W && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=" \
-  part W_startup_nocmdbuf "${TW:-110}" python -m experiments.bench_startup \
-  --config configs/sim_grasp.py --config.train.init_on_host=True \
-  --config.train.batch_size=256 --runs 1 --out "$OUT/bench_startup_nocmdbuf.json"
+startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
+  local name=$1; shift
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-110}" \
+    python -m experiments.bench_startup --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" \
+    --config.train.init_on_host=True --config.train.batch_size=256 --runs 1 \
+    --out "$OUT/bench_$name.json"
+}
+want B && startup B_startup
+want W && startup W_startup_nocmdbuf --xla_gpu_enable_command_buffer=
+want T && startup T_startup_llvm_parallel --xla_gpu_enable_llvm_module_compilation_parallelism=true
 tar czf /tmp/gpu_call.tgz -C "$OUT" . && rm -rf "${OUT:?}"/* && mv /tmp/gpu_call.tgz "$OUT/"
 echo "[gpu_call] done at $(( SECONDS - s )) s"
