@@ -15,7 +15,8 @@
 #   A. call1_qkv with cuDNN attention in the ViTs only (the default, the baseline), then also
 #      in the flow, then also in the text tower: the padding is now to an even length, not 64
 #      as when all four were slower (3a6611e) (TA s each, default 50);
-#   F. the train step at batch 64 with the flat optimizer (bench_policy --flat) (TF, 170);
+#   F. the train step at batch 64, then 128, with the flat optimizer (bench_policy --flat): the
+#      aim is 1,500 images/s at 64 or the best batch that fits; 128 was cut at 5f7d03d (TF, 330);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
 #      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 110);
@@ -56,8 +57,9 @@ if want A; then
       --attention_modules "$m" --out "$OUT/bench_policy_call_${m//,/_}.json" ${BENCH_ARGS:-}
   done
 fi
-want F && part F_train_flat "${TF:-170}" python -m experiments.bench_policy --only train \
-  --train-batches 64 --flat --out "$OUT/bench_policy_train_flat.json" ${BENCH_ARGS:-}
+want F && part F_train_flat "${TF:-330}" python -m experiments.bench_policy \
+  --only train,train_rest --train-batches 64,128 --flat --out "$OUT/bench_policy_train_flat.json" \
+  ${BENCH_ARGS:-}
 want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-135}" \
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
