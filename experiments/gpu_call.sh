@@ -19,7 +19,7 @@
 #      aim is 1,500 images/s at 64 or the best batch that fits; 128 was cut at 5f7d03d (TF, 330);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
-#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 110);
+#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 130);
 #   W. B with XLA's command buffers off: whether the 5.1 s between the step's compile and its
 #      first result (at 5f7d03d) is the CUDA graphs' capture at the first run (TW);
 #   T. B with --xla_gpu_enable_llvm_module_compilation_parallelism=true: the LLVM modules
@@ -64,7 +64,7 @@ want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1; shift
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-110}" \
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-130}" \
     python -m experiments.bench_startup --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" \
     --config.train.init_on_host=True --config.train.batch_size=256 --runs 1 \
     --out "$OUT/bench_$name.json"
