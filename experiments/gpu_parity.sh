@@ -8,16 +8,20 @@
 #
 # Variables: OUT, EPOCHS (default 6: about 400 s in all on an H100, at the 40 steps/s that
 # batch 128 trains at), BATCHES (default 64,256), SEED (default 0), TP (the parity runs' time
-# limit, default 450 s), WORK (default runs/gpu_parity), EXTRA (more --config.<key>=<value>
-# overrides for every run, e.g. --config.train.init_on_host=True). A second call on the same warm
+# limit, default 450 s), CONFIG (default configs/gpu_grasp.py; configs/sim_grasp.py is the
+# throughput's model: its 1,200 demos at 96 px need two calls on one warm machine, the first
+# with TP=1 to make the data alone, the second to train), WORK (default runs/gpu_parity;
+# runs/gpu_parity_<config> for another CONFIG), EXTRA (more --config.<key>=<value> overrides
+# for every run, e.g. --config.train.init_on_host=True). A second call on the same warm
 # machine keeps the data and a finished run (its training resumes at its end); a run cut by
 # TP starts again, since batch_parity saves no checkpoint before a run's end. The JSON
 # ($OUT/batch_parity_gpu.json) is written after every run.
 set -uo pipefail
 : "${OUT:?set OUT}"
 cd "$(dirname "$0")/.."
-W=${WORK:-runs/gpu_parity}
-CFG=configs/gpu_grasp.py
+CFG=${CONFIG:-configs/gpu_grasp.py}
+NAME=$(basename "$CFG" .py)
+W=${WORK:-runs/gpu_parity$([ "$NAME" = gpu_grasp ] || echo "_$NAME")}
 mkdir -p "$W" "$OUT"
 s=$SECONDS
 nvidia-smi -L > "$OUT/device.txt" 2>&1
