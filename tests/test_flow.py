@@ -7,6 +7,7 @@ import pytest
 
 from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_times, \
     timestep_embedding
+from posa_jax.models.vit import attend
 
 
 def test_euler_integrates_constant_field_exactly():
@@ -143,6 +144,43 @@ def test_step_cache_gives_the_velocity_at_each_step(scan):
     p_ada = ada.init(jax.random.key(0), x, jnp.zeros(2), obs)
     with pytest.raises(ValueError, match="adaln off"):
         ada.apply(p_ada, None, taus, None, memory=memory[:2], step_memory=True)
+
+
+@pytest.mark.parametrize("scan", [False, True])
+def test_padded_step_cache_gives_the_same_velocity(scan):
+    """The step cache's keys zero-padded to a multiple (``key_multiple``) and masked in every
+    cross-attention: the velocity and the last block's weights (over the real keys) of the
+    unpadded cache, to rounding; ``vit.attend`` with ``kv_len`` likewise ignores the padding."""
+    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=4, num_heads=4, scan=scan)
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
+    params = model.init(jax.random.key(0), x, jnp.zeros(2), obs)
+    memory = model.apply(params, None, None, obs, memory_only=True)
+    taus = step_times(3)
+    plain = model.apply(params, None, taus, None, memory=memory, step_memory=True)
+    padded = model.apply(params, None, taus, None, memory=memory, step_memory=True,
+                         key_multiple=16)
+    assert plain[0][0].shape == (3, 2, 8, 4, 8) and padded[0][0].shape == (3, 2, 16, 4, 8)
+    np.testing.assert_array_equal(padded[1][1][:, :, :8], plain[1][1])
+    assert not np.any(padded[1][0][:, :, 8:])
+    for n in (0, 2):
+        entry = lambda cache: jax.tree.map(lambda a: a[n], cache)  # noqa: E731
+        ref, inter = model.apply(params, x, None, None, step_kv=entry(plain),
+                                 mutable=["intermediates"])
+        v, inter_p = model.apply(params, x, None, None, step_kv=entry(padded),
+                                 mutable=["intermediates"])
+        np.testing.assert_allclose(v, ref, atol=1e-6)
+        w = inter_p["intermediates"]["block3"]["cross_attn_weights"][0]
+        assert w.shape == (2, 30, 8)
+        np.testing.assert_allclose(w, inter["intermediates"]["block3"]["cross_attn_weights"][0],
+                                   atol=1e-7)
+    q, k, v = (jnp.asarray(rng.normal(size=s), jnp.float32)
+               for s in ((2, 30, 4, 8), (2, 16, 4, 8), (2, 16, 4, 8)))
+    np.testing.assert_allclose(attend(q, k, v, False, None, kv_len=9),
+                               attend(q, k[:, :9], v[:, :9], False, None), atol=1e-6)
+    assert not np.allclose(attend(q, k, v, False, None),
+                           attend(q, k[:, :9], v[:, :9], False, None))
 
 
 @pytest.mark.parametrize("fused", [False, True])

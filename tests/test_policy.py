@@ -249,13 +249,16 @@ def test_bf16_compute_and_sampling(tiny):
 
 def test_memory_cache_gives_the_same_actions(tiny):
     """The observation-memory cache (the default) changes the program, not the numbers: the
-    same chunk as the loop over the uncached velocity (fp32). The unrolled sampler is checked
-    at the flow level (tests/test_flow.py)."""
+    same chunk as the loop over the uncached velocity (fp32), also with the step cache's keys
+    padded to a multiple of 64 (a GPU's default). The unrolled sampler is checked at the flow
+    level (tests/test_flow.py)."""
     _, model, params, batch = tiny
     obs = {k: batch[k][:2] for k in P.OBS_KEYS}
     key = jax.random.key(4)
     ref = P.sample_actions(model, params, obs, key, cache_memory=False)
     np.testing.assert_allclose(P.sample_actions(model, params, obs, key), ref, atol=1e-5)
+    np.testing.assert_allclose(P.sample_actions(model, params, obs, key, key_multiple=64), ref,
+                               atol=1e-5)
 
 
 def test_no_state_token(tiny):

@@ -33,7 +33,9 @@ Step cache: the time token depends on tau alone, and the sampler's times are kno
 and returns, per block, the whole memory's keys and values at each of them [N, B, 1 + S, heads,
 head_dim]; ``__call__(x_tau, None, None, step_kv=entry n of it)`` is then the velocity at the
 n-th time, with no time MLP, time-token projections or concatenation inside the sampler's loop
-(the same numbers again; without adaLN, whose condition is the time's embedding).
+(the same numbers again; without adaLN, whose condition is the time's embedding). Its keys may
+be zero-padded to a multiple (``key_multiple``; the sampler's default ``step_key_multiple()``),
+masked in every cross-attention: the same numbers to rounding, and no padding inside the loop.
 """
 
 from __future__ import annotations
@@ -74,10 +76,11 @@ class Attention(nn.Module):
 
     @nn.compact
     def __call__(self, x, kv, mask=None, return_weights: bool = False, cached=None,
-                 kv_only: bool = False):
+                 kv_only: bool = False, kv_len: int | None = None):
         """``cached`` (keys, values) [B, S', heads, hd] are appended after kv's own (with
         ``kv`` None they are all the keys and values); with ``kv_only`` the call returns kv's
-        (keys, values) and nothing else."""
+        (keys, values) and nothing else. ``kv_len``: only the first kv_len keys are real, the
+        rest padding (masked; the weights cover the real ones)."""
         d = (x if kv is None else kv).shape[-1]
         hd = d // self.num_heads
         project = lambda names, y: fused_dense(self, names, y, (self.num_heads, hd),  # noqa
@@ -98,17 +101,22 @@ class Attention(nn.Module):
         if cached is not None:
             k = jnp.concatenate([k, cached[0].astype(k.dtype)], axis=1)
             v = jnp.concatenate([v, cached[1].astype(v.dtype)], axis=1)
+        if kv_len is not None and kv_len >= k.shape[1]:
+            kv_len = None
         if resolve_impl(self.attention_impl, q.dtype) not in (None, "xla") and not return_weights:
-            o = attend(q, k, v, mask is not None, self.attention_impl)
+            o = attend(q, k, v, mask is not None, self.attention_impl, kv_len)
             return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o), None
         logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32)
         logits = logits / math.sqrt(hd)
         if mask is not None:
             logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+        if kv_len is not None:
+            logits = jnp.where(jnp.arange(k.shape[1]) < kv_len, logits,
+                               jnp.finfo(jnp.float32).min)
         w = jax.nn.softmax(logits, axis=-1)
         out = jnp.einsum("bhts,bshd->bthd", w.astype(self.dtype), v)
         out = nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(out)
-        return out, (w.mean(axis=1) if return_weights else None)
+        return out, (w.mean(axis=1)[..., :kv_len] if return_weights else None)
 
 
 class DecoderBlock(nn.Module):
@@ -128,10 +136,11 @@ class DecoderBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, mem, deterministic: bool = True, cached=None,
-                 memory_only: bool = False, cond=None):
+                 memory_only: bool = False, cond=None, kv_len: int | None = None):
         """``memory_only``: the cross-attention (keys, values) of ``mem`` (x unused); else the
         block's output, with ``cached`` memory keys/values appended after ``mem``'s own (with
-        ``mem`` None, ``cached`` is the whole memory's)."""
+        ``mem`` None, ``cached`` is the whole memory's; ``kv_len``: its real keys, the rest
+        padding)."""
         cross = Attention(self.num_heads, self.dtype, self.attention_impl, self.fused_qkv,
                           name="cross_attn")
         if memory_only:
@@ -162,7 +171,7 @@ class DecoderBlock(nn.Module):
         # the weights only where they are collected (apply(..., mutable="intermediates")):
         # elsewhere this attention may run a fused kernel too
         sow = self.sow_cross and self.is_mutable_collection("intermediates")
-        h, w = cross(norm("ln2", 1, x), mem, return_weights=sow, cached=cached)
+        h, w = cross(norm("ln2", 1, x), mem, return_weights=sow, cached=cached, kv_len=kv_len)
         if sow:
             self.sow("intermediates", "cross_attn_weights", w)
         x = x + mod[1][2] * drop(h)
@@ -204,14 +213,15 @@ class FlowTransformer(nn.Module):
     @nn.compact
     def __call__(self, x_tau: jnp.ndarray | None, tau: jnp.ndarray | None, obs_tokens,
                  deterministic: bool = True, memory=None, memory_only: bool = False,
-                 step_memory: bool = False, step_kv=None):
+                 step_memory: bool = False, step_kv=None, key_multiple: int = 1):
         """x_tau [B, T, A], tau [B], obs_tokens [B, S, D_obs] -> velocity [B, T, A] float32.
 
         ``memory_only``: returns the observation memory cache (module docstring; x_tau and tau
         unused); ``memory``: that cache, in place of ``obs_tokens`` (which may then be None).
         ``step_memory``: with ``memory`` and the sampler's times ``tau`` [N], returns the step
-        cache (module docstring); ``step_kv``: one step's entry of it, in place of ``memory``
-        and ``tau`` (both unused)."""
+        cache (module docstring), its keys zero-padded to a multiple of ``key_multiple``;
+        ``step_kv``: one step's entry of it, in place of ``memory`` and ``tau`` (both unused;
+        keys past the memory's own count are padding, masked)."""
         d = self.width
         if (step_memory or step_kv is not None) and self.adaln:
             raise ValueError("the sampler's step cache needs flow.adaln off: adaLN conditions "
@@ -226,9 +236,14 @@ class FlowTransformer(nn.Module):
         if step_memory:
             if memory is None or tau is None:
                 raise ValueError("step_memory needs memory (the observation cache) and tau")
-            return self._step_memory(time_embedding(tau), mem_norm, memory)
+            return self._step_memory(time_embedding(tau), mem_norm, memory, key_multiple)
         if step_kv is not None:
-            return self._velocity(x_tau, None, None, step_kv, deterministic)
+            pos = self.get_variable("params", "memory_pos")
+            if pos is None:
+                raise ValueError("step_kv needs the flow's parameters (memory_pos): apply it "
+                                 "with the params the step cache was made with")
+            return self._velocity(x_tau, None, None, step_kv, deterministic,
+                                  kv_len=pos.shape[0])
         if memory is None:  # the observation part of the memory: per-token, tau-free
             obs = nn.Dense(d, dtype=self.dtype, name="obs_proj")(obs_tokens)
             mem_pos = self._memory_pos(obs.shape[1])
@@ -263,16 +278,20 @@ class FlowTransformer(nn.Module):
         """temb [N, D] -> the memory's time token [N, 1, D]."""
         return mem_norm(temb[:, None] + mem_pos[:1].astype(temb.dtype))
 
-    def _step_memory(self, temb, mem_norm, memory):
+    def _step_memory(self, temb, mem_norm, memory, key_multiple: int = 1):
         """temb [N, D] (the sampler's N times), memory (the observation cache) -> per block
-        (keys, values) [N, B, 1 + S, heads, hd]: the time token's, then the observations'."""
+        (keys, values) [N, B, 1 + S (+ zeros to a multiple of key_multiple), heads, hd]: the
+        time token's, then the observations'."""
         mem_t = self._time_token(temb, mem_norm, self._memory_pos(memory[0][0].shape[1]))
+        extra = -(1 + memory[0][0].shape[1]) % max(1, int(key_multiple))
 
-        def join(t, o):  # t [N, 1, H, hd], o [B, S, H, hd] -> [N, B, 1 + S, H, hd]
+        def join(t, o):  # t [N, 1, H, hd], o [B, S, H, hd] -> [N, B, 1 + S (+ extra), H, hd]
             n, b = t.shape[0], o.shape[0]
-            return jnp.concatenate(
-                [jnp.broadcast_to(t[:, None], (n, b) + t.shape[1:]),
-                 jnp.broadcast_to(o[None].astype(t.dtype), (n,) + o.shape)], axis=2)
+            parts = [jnp.broadcast_to(t[:, None], (n, b) + t.shape[1:]),
+                     jnp.broadcast_to(o[None].astype(t.dtype), (n,) + o.shape)]
+            if extra:
+                parts.append(jnp.zeros((n, b, extra) + o.shape[2:], t.dtype))
+            return jnp.concatenate(parts, axis=2)
 
         out = []
         for i, (k_obs, v_obs) in enumerate(memory):
@@ -280,9 +299,10 @@ class FlowTransformer(nn.Module):
             out.append((join(k_t, k_obs), join(v_t, v_obs)))
         return tuple(out)
 
-    def _velocity(self, x_tau, mem, cond, cached, deterministic):
+    def _velocity(self, x_tau, mem, cond, cached, deterministic, kv_len: int | None = None):
         """The action tokens through the blocks: memory ``mem`` (None: ``cached`` is the
-        whole memory's keys and values), ``cached`` per block or None."""
+        whole memory's keys and values, its first ``kv_len`` real), ``cached`` per block or
+        None."""
         _, t, a = x_tau.shape
         if (t, a) != (self.chunk, self.action_dim):
             raise ValueError(f"action chunk has shape [{t}, {a}], expected "
@@ -299,12 +319,23 @@ class FlowTransformer(nn.Module):
                 lambda *a: jnp.stack(a), *cached[:first])
             x = scan_blocks(self, self._block(0, parent=None, name=None),
                             [f"block{i}" for i in range(first)], x, stacked,
-                            lambda blk, h, c: blk(h, mem, True, cached=c, cond=cond))
+                            lambda blk, h, c: blk(h, mem, True, cached=c, cond=cond,
+                                                  kv_len=kv_len))
         for i in range(first, self.depth):
             x = self._block(i)(x, mem, deterministic,
-                               cached=None if cached is None else cached[i], cond=cond)
+                               cached=None if cached is None else cached[i], cond=cond,
+                               kv_len=kv_len)
         x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
+
+
+def step_key_multiple() -> int:
+    """The multiple the sampler pads its step cache's keys to: 64 on a GPU, 1 elsewhere (the
+    CPU's numbers stay as they were). On an H100 XLA's split-K padded each cross-attention's
+    cached values and its probabilities to 576 keys at every Euler step (16 of the paper
+    call's 223 loop kernels, 515 keys, 5f7d03d), and cuDNN's attention pads odd lengths there
+    too; padded once before the loop, the keys need neither."""
+    return 64 if jax.default_backend() == "gpu" else 1
 
 
 def loop_params(params: dict, dtype, fused: bool = False) -> dict:

@@ -65,7 +65,8 @@ import ml_collections
 from posa_jax import actions as actions_lib
 from posa_jax import anchors, losses
 from posa_jax.models.anchor import AnchorHead
-from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_times
+from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_key_multiple, \
+    step_times
 from posa_jax.models.grasp import GraspHead, grasp_errors, map_moments, pool
 from posa_jax.models.text import TextEncoder
 from posa_jax.models.vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD, ViT, \
@@ -415,9 +416,11 @@ class PosAPolicy(nn.Module):
         flow's observation cache from ``flow_memory``, in place of obs)."""
         return self.flow(x_tau, tau, obs_tokens, deterministic, memory=memory)
 
-    def flow_step_memory(self, memory, taus):
-        """The flow's step cache (``models.flow``) at the sampler's times taus [N]."""
-        return self.flow(None, taus, None, memory=memory, step_memory=True)
+    def flow_step_memory(self, memory, taus, key_multiple: int = 1):
+        """The flow's step cache (``models.flow``) at the sampler's times taus [N], its keys
+        zero-padded to a multiple of ``key_multiple``."""
+        return self.flow(None, taus, None, memory=memory, step_memory=True,
+                         key_multiple=key_multiple)
 
     def step_velocity(self, x_tau, step_kv):
         """x_tau [B, T, A] -> v [B, T, A] float32 from one entry of the step cache."""
@@ -660,13 +663,15 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
                    num_steps: int | None = None, return_encoding: bool = False,
                    unroll: bool = False, cache_memory: bool = True,
                    known: jnp.ndarray | None = None, weights: jnp.ndarray | None = None,
-                   cache_steps: bool = True):
+                   cache_steps: bool = True, key_multiple: int | None = None):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
     (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``),
     unrolled into straight-line code with ``unroll`` (``euler_sample``). ``cache_memory``: the
     observation's cross-attention keys/values computed once, not at every step (same numbers);
     with ``cache_steps`` too, the time token's at every step, before the loop (the flow's step
-    cache: fewer kernels a step, same numbers; without adaLN).
+    cache: fewer kernels a step, same numbers; without adaLN), its keys padded to a multiple of
+    ``key_multiple`` (default ``flow.step_key_multiple()``: 64 on a GPU, 1 elsewhere; masked,
+    the same numbers to rounding).
     ``known`` [B,T,A] (normalised) with ``weights`` broadcastable to it: inpainting, the
     weight-1 entries pinned to ``known`` (``euler_sample``).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
@@ -690,7 +695,8 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     variables = {"params": {**params, "flow": loop_params(params["flow"], model.dtype,
                                                           bool(m.get("fused_qkv", False)))}}
     if indexed:
-        step_mem = model.apply(variables, memory, step_times(steps),
+        multiple = step_key_multiple() if key_multiple is None else key_multiple
+        step_mem = model.apply(variables, memory, step_times(steps), multiple,
                                method=PosAPolicy.flow_step_memory)
 
         def velocity(x, tau, k):

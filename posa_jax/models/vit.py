@@ -107,16 +107,18 @@ def resize_pos_embedding(pos: jax.Array, src_grid: tuple[int, int],
     return out.reshape(dst_grid[0] * dst_grid[1], -1).astype(pos.dtype)
 
 
-def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 64):
+def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 64,
+                      kv_len: int | None = None):
     """Attention of q [B, T, H, Dh] over k, v [B, S, H, Dh] with T and S each zero-padded up
-    to a multiple of ``multiple``; the padded keys are masked (``key_value_seq_lengths`` = S),
-    the padded queries dropped. ``causal`` needs T == S (self-attention)."""
+    to a multiple of ``multiple``; the padded keys are masked (``key_value_seq_lengths`` = S,
+    or ``kv_len`` where only the first kv_len keys are real), the padded queries dropped.
+    ``causal`` needs T == S (self-attention)."""
     b, t = q.shape[:2]
     s = k.shape[1]
     if causal and t != s:
         raise ValueError(f"causal attention needs as many queries as keys, got {t} and {s}")
     pad = lambda x, n: jnp.pad(x, ((0, 0), (0, -n % multiple), (0, 0), (0, 0)))  # noqa: E731
-    lengths = jnp.full((b,), s, jnp.int32)
+    lengths = jnp.full((b,), s if kv_len is None else kv_len, jnp.int32)
     o = jax.nn.dot_product_attention(pad(q, t), pad(k, s), pad(v, s), is_causal=causal,
                                      key_value_seq_lengths=lengths, implementation=impl)
     return o[:, :t]
@@ -137,21 +139,24 @@ def resolve_impl(impl: str | None, dtype) -> str | None:
     return "cudnn" if half and jax.default_backend() == "gpu" else "xla"
 
 
-def attend(q, k, v, causal: bool, impl: str | None):
+def attend(q, k, v, causal: bool, impl: str | None, kv_len: int | None = None):
     """Multi-head attention q [B, T, H, Dh], k, v [B, S, H, Dh] -> [B, T, H, Dh] with kernel
     ``impl`` (None: XLA). For 'cudnn', shapes cuDNN refuses go to the padded variant (each
     multiple of ``PAD_MULTIPLES`` in turn), then to XLA (see module doc). 'auto': 'cudnn'
-    on a GPU for bfloat16 or float16 inputs, else XLA's."""
+    on a GPU for bfloat16 or float16 inputs, else XLA's. ``kv_len``: only the first kv_len
+    keys are real, the rest padding (masked)."""
     impl = resolve_impl(impl, q.dtype)
+    lengths = None if kv_len is None else jnp.full((q.shape[0],), kv_len, jnp.int32)
     try:
-        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl)
+        return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=impl,
+                                            key_value_seq_lengths=lengths)
     except NotImplementedError as err:
         if impl != "cudnn":
             raise
         errors = [f"unpadded: {err}"]
     for multiple in PAD_MULTIPLES:
         try:
-            o = _padded_attention(q, k, v, causal, impl, multiple)
+            o = _padded_attention(q, k, v, causal, impl, multiple, kv_len)
         except NotImplementedError as err:
             errors.append(f"padded to a multiple of {multiple}: {err}")
             continue
@@ -160,7 +165,8 @@ def attend(q, k, v, causal: bool, impl: str | None):
         return o
     _warn_once(f"cuDNN attention refused q {q.shape}, kv {k.shape[1]} tokens "
                f"({'; '.join(errors)}); using XLA's attention")
-    return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=None)
+    return jax.nn.dot_product_attention(q, k, v, is_causal=causal, implementation=None,
+                                        key_value_seq_lengths=lengths)
 
 
 _WARNED: set[str] = set()
