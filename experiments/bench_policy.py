@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 import posa_jax  # noqa: E402,F401
 from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
+from posa_jax.models.flow import step_key_multiple  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
 from posa_jax.profiling import kernel_counts, op_names, profile_calls  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
@@ -210,6 +211,8 @@ def main():
     # were 2,163 of the paper train step's 6,950 at batch 64, 9.2 of its 111 ms (H100, 5f7d03d)
     ap.add_argument("--flat", action="store_true", help="the train step with the flat "
                     "optimizer (config.optim.flat)")
+    ap.add_argument("--key_multiple", type=int, default=None, help="the sampler's step-cache "
+                    "keys padded to this multiple (default: sample_actions', 64 on a GPU)")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--compile_only", action="store_true", help="the policy calls compiled and "
                     "their kernels counted, not timed (e.g. the paper config on a CPU)")
@@ -266,7 +269,8 @@ def main():
             cfg.model.fused_qkv = True
             mdl = P.build_policy(cfg, END_QUERY_IDS)
         call = jax.jit(lambda p, o, r: P.sample_actions(mdl, p, o, r, unroll=unroll,
-                                                        cache_memory=cache, cache_steps=steps))
+                                                        cache_memory=cache, cache_steps=steps,
+                                                        key_multiple=args.key_multiple))
         obs = {k: jnp.asarray(v) for k, v in synthetic_batch(config, b).items()
                if k in P.OBS_KEYS}
         lowered = call.lower(params, obs, jax.random.key(1))
@@ -280,7 +284,8 @@ def main():
             with open(os.path.join(args.hlo_dir, f"{name}.hlo.txt"), "w") as f:
                 f.write(hlo)
         meta = dict(flow_steps=config.loss.flow_steps, unrolled=unroll, memory_cache=cache,
-                    step_cache=cache and steps)
+                    step_cache=cache and steps,
+                    step_key_multiple=args.key_multiple or step_key_multiple())
         if args.compile_only:
             res["policy_call"][name] = dict(meta, fused_qkv=fused, batch=b,
                                             kernels=kernel_counts(hlo))

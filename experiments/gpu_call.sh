@@ -12,14 +12,16 @@
 #      itself in the CUDA graph (TC, 70);
 #   L. call1_qkv on cuBLASLt, Triton's GEMMs off: the bias adds in the GEMMs' epilogues
 #      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 70);
-#   A. call1_qkv with cuDNN attention in the ViTs only (the default, the baseline), then also
-#      in the flow, then also in the text tower: the padding is now to an even length, not 64
-#      as when all four were slower (3a6611e) (TA s each, default 50);
+#   A. call1_qkv with cuDNN attention in the ViTs only (the default), first with the step
+#      cache's keys unpadded (--key_multiple 1, as at 5f7d03d), then padded to 64 (the GPU's
+#      default now), then with cuDNN in the flow too, then in the text tower too: cuDNN's
+#      padding is to an even length now, not 64 as when all four were slower (3a6611e)
+#      (TA s each, default 50);
 #   F. the train step at batch 64, then 128, with the flat optimizer (bench_policy --flat): the
 #      aim is 1,500 images/s at 64 or the best batch that fits; 128 was cut at 5f7d03d (TF, 330);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
-#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 130);
+#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 125);
 #   W. B with XLA's command buffers off: whether the 5.1 s between the step's compile and its
 #      first result (at 5f7d03d) is the CUDA graphs' capture at the first run (TW);
 #   T. B with --xla_gpu_enable_llvm_module_compilation_parallelism=true: the LLVM modules
@@ -52,6 +54,8 @@ want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false
   part L_policy_cublaslt "${TL:-70}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
 if want A; then
+  part A_call_clip_vision_dino_keys1 "${TA:-50}" python -m experiments.bench_policy \
+    --only call1_qkv --key_multiple 1 --out "$OUT/bench_policy_call_keys1.json" ${BENCH_ARGS:-}
   for m in clip_vision,dino clip_vision,dino,flow clip_vision,dino,text,flow; do
     part "A_call_${m//,/_}" "${TA:-50}" python -m experiments.bench_policy --only call1_qkv \
       --attention_modules "$m" --out "$OUT/bench_policy_call_${m//,/_}.json" ${BENCH_ARGS:-}
@@ -64,7 +68,7 @@ want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1; shift
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-130}" \
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-125}" \
     python -m experiments.bench_startup --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" \
     --config.train.init_on_host=True --config.train.batch_size=256 --runs 1 \
     --out "$OUT/bench_$name.json"
