@@ -24,7 +24,6 @@ import numpy as np  # noqa: E402
 import posa_jax  # noqa: E402,F401
 from posa_jax.config import ATTENTION_MODULES, load_config_file  # noqa: E402
 from posa_jax.models import policy as P  # noqa: E402
-from posa_jax.models.flow import step_key_multiple  # noqa: E402
 from posa_jax.models.vit import ViT  # noqa: E402
 from posa_jax.profiling import kernel_counts, op_names, profile_calls  # noqa: E402
 from posa_jax.provenance import provenance  # noqa: E402
@@ -211,8 +210,8 @@ def main():
     # were 2,163 of the paper train step's 6,950 at batch 64, 9.2 of its 111 ms (H100, 5f7d03d)
     ap.add_argument("--flat", action="store_true", help="the train step with the flat "
                     "optimizer (config.optim.flat)")
-    ap.add_argument("--key_multiple", type=int, default=None, help="the sampler's step-cache "
-                    "keys padded to this multiple (default: sample_actions', 64 on a GPU)")
+    ap.add_argument("--key_multiple", type=int, default=1, help="the sampler's step-cache "
+                    "keys zero-padded to this multiple before its loop (sample_actions)")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--compile_only", action="store_true", help="the policy calls compiled and "
                     "their kernels counted, not timed (e.g. the paper config on a CPU)")
@@ -285,7 +284,7 @@ def main():
                 f.write(hlo)
         meta = dict(flow_steps=config.loss.flow_steps, unrolled=unroll, memory_cache=cache,
                     step_cache=cache and steps,
-                    step_key_multiple=args.key_multiple or step_key_multiple())
+                    step_key_multiple=args.key_multiple)
         if args.compile_only:
             res["policy_call"][name] = dict(meta, fused_qkv=fused, batch=b,
                                             kernels=kernel_counts(hlo))

@@ -12,11 +12,11 @@
 #      itself in the CUDA graph (TC, 70);
 #   L. call1_qkv on cuBLASLt, Triton's GEMMs off: the bias adds in the GEMMs' epilogues
 #      (the call ran 795 bias and residual add kernels at 6e74ab6) (TL, 70);
-#   A. call1_qkv with cuDNN attention in the ViTs only (the default), first with the step
-#      cache's keys unpadded (--key_multiple 1, as at 5f7d03d), then padded to 64 (the GPU's
-#      default now), then with cuDNN in the flow too, then in the text tower too: cuDNN's
-#      padding is to an even length now, not 64 as when all four were slower (3a6611e)
-#      (TA s each, default 50);
+#   A. call1_qkv with cuDNN attention in the ViTs only (the default), as it is, then with the
+#      step cache's keys padded to 64 before the loop (--key_multiple 64: XLA's split-K padded
+#      them at every step at 5f7d03d), then with cuDNN in the flow too, then in the text tower
+#      too: cuDNN's padding is to an even length now, not 64 as when all four were slower
+#      (3a6611e) (TA s each, default 50);
 #   F. the train step at batch 64, then 128, with the flat optimizer (bench_policy --flat): the
 #      aim is 1,500 images/s at 64 or the best batch that fits; 128 was cut at 5f7d03d (TF, 330);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
@@ -54,11 +54,12 @@ want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false
   part L_policy_cublaslt "${TL:-70}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
 if want A; then
-  part A_call_clip_vision_dino_keys1 "${TA:-50}" python -m experiments.bench_policy \
-    --only call1_qkv --key_multiple 1 --out "$OUT/bench_policy_call_keys1.json" ${BENCH_ARGS:-}
+  part A_call_keys1 "${TA:-50}" python -m experiments.bench_policy --only call1_qkv \
+    --out "$OUT/bench_policy_call_keys1.json" ${BENCH_ARGS:-}
   for m in clip_vision,dino clip_vision,dino,flow clip_vision,dino,text,flow; do
-    part "A_call_${m//,/_}" "${TA:-50}" python -m experiments.bench_policy --only call1_qkv \
-      --attention_modules "$m" --out "$OUT/bench_policy_call_${m//,/_}.json" ${BENCH_ARGS:-}
+    part "A_call_keys64_${m//,/_}" "${TA:-50}" python -m experiments.bench_policy \
+      --only call1_qkv --key_multiple 64 --attention_modules "$m" \
+      --out "$OUT/bench_policy_call_keys64_${m//,/_}.json" ${BENCH_ARGS:-}
   done
 fi
 want F && part F_train_flat "${TF:-330}" python -m experiments.bench_policy \

@@ -250,8 +250,8 @@ def test_bf16_compute_and_sampling(tiny):
 def test_memory_cache_gives_the_same_actions(tiny):
     """The observation-memory cache (the default) changes the program, not the numbers: the
     same chunk as the loop over the uncached velocity (fp32), also with the step cache's keys
-    padded to a multiple of 64 (a GPU's default). The unrolled sampler is checked at the flow
-    level (tests/test_flow.py)."""
+    padded to a multiple of 64. The unrolled sampler is checked at the flow level
+    (tests/test_flow.py)."""
     _, model, params, batch = tiny
     obs = {k: batch[k][:2] for k in P.OBS_KEYS}
     key = jax.random.key(4)

@@ -34,8 +34,11 @@ and returns, per block, the whole memory's keys and values at each of them [N, B
 head_dim]; ``__call__(x_tau, None, None, step_kv=entry n of it)`` is then the velocity at the
 n-th time, with no time MLP, time-token projections or concatenation inside the sampler's loop
 (the same numbers again; without adaLN, whose condition is the time's embedding). Its keys may
-be zero-padded to a multiple (``key_multiple``; the sampler's default ``step_key_multiple()``),
-masked in every cross-attention: the same numbers to rounding, and no padding inside the loop.
+be zero-padded to a multiple (``key_multiple``), masked in every cross-attention: the same
+numbers to rounding, and no padding inside the loop. (On an H100 XLA's split-K padded each
+cross-attention's cached values and probabilities from 515 to 576 keys at every Euler step:
+16 of the paper call's 223 loop kernels at 5f7d03d. Whether 64 removes them there is not
+measured yet; on the CPU it adds 8 kernels a step, so the sampler's default is 1.)
 """
 
 from __future__ import annotations
@@ -327,15 +330,6 @@ class FlowTransformer(nn.Module):
                                kv_len=kv_len)
         x = nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
         return nn.Dense(a, dtype=jnp.float32, name="head")(x).astype(jnp.float32)
-
-
-def step_key_multiple() -> int:
-    """The multiple the sampler pads its step cache's keys to: 64 on a GPU, 1 elsewhere (the
-    CPU's numbers stay as they were). On an H100 XLA's split-K padded each cross-attention's
-    cached values and its probabilities to 576 keys at every Euler step (16 of the paper
-    call's 223 loop kernels, 515 keys, 5f7d03d), and cuDNN's attention pads odd lengths there
-    too; padded once before the loop, the keys need neither."""
-    return 64 if jax.default_backend() == "gpu" else 1
 
 
 def loop_params(params: dict, dtype, fused: bool = False) -> dict:

@@ -65,8 +65,7 @@ import ml_collections
 from posa_jax import actions as actions_lib
 from posa_jax import anchors, losses
 from posa_jax.models.anchor import AnchorHead
-from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_key_multiple, \
-    step_times
+from posa_jax.models.flow import FlowTransformer, euler_sample, loop_params, step_times
 from posa_jax.models.grasp import GraspHead, grasp_errors, map_moments, pool
 from posa_jax.models.text import TextEncoder
 from posa_jax.models.vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD, ViT, \
@@ -663,15 +662,14 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
                    num_steps: int | None = None, return_encoding: bool = False,
                    unroll: bool = False, cache_memory: bool = True,
                    known: jnp.ndarray | None = None, weights: jnp.ndarray | None = None,
-                   cache_steps: bool = True, key_multiple: int | None = None):
+                   cache_steps: bool = True, key_multiple: int = 1):
     """obs {images uint8 [B,C,H,W,3], tokens int32 [B,L], state f32 [B,S]} -> actions [B,T,A]
     (normalised units) by ``num_steps`` Euler steps (default ``config.loss.flow_steps``),
     unrolled into straight-line code with ``unroll`` (``euler_sample``). ``cache_memory``: the
     observation's cross-attention keys/values computed once, not at every step (same numbers);
     with ``cache_steps`` too, the time token's at every step, before the loop (the flow's step
-    cache: fewer kernels a step, same numbers; without adaLN), its keys padded to a multiple of
-    ``key_multiple`` (default ``flow.step_key_multiple()``: 64 on a GPU, 1 elsewhere; masked,
-    the same numbers to rounding).
+    cache: fewer kernels a step, same numbers; without adaLN), its keys zero-padded to a
+    multiple of ``key_multiple`` before the loop (masked: the same numbers to rounding).
     ``known`` [B,T,A] (normalised) with ``weights`` broadcastable to it: inpainting, the
     weight-1 entries pinned to ``known`` (``euler_sample``).
     With ``return_encoding``: (actions, the ``encode`` dict), e.g. for the anchor maps."""
@@ -695,8 +693,7 @@ def sample_actions(model: PosAPolicy, params, obs: dict, rng: jax.Array,
     variables = {"params": {**params, "flow": loop_params(params["flow"], model.dtype,
                                                           bool(m.get("fused_qkv", False)))}}
     if indexed:
-        multiple = step_key_multiple() if key_multiple is None else key_multiple
-        step_mem = model.apply(variables, memory, step_times(steps), multiple,
+        step_mem = model.apply(variables, memory, step_times(steps), key_multiple,
                                method=PosAPolicy.flow_step_memory)
 
         def velocity(x, tau, k):
