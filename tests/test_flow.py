@@ -112,17 +112,24 @@ def test_observation_memory_cache_gives_the_uncached_velocity():
                                atol=1e-6)
 
 
+def _four_blocks_and_memory(scan: bool, seed: int):
+    """A 4-block flow, its inputs x [2, 30, 17] and obs [2, 7, 12], params, the observation
+    cache, and the rng that drew the inputs."""
+    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=4, num_heads=4, scan=scan)
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
+    params = model.init(jax.random.key(0), x, jnp.zeros(2), obs)
+    memory = model.apply(params, None, None, obs, memory_only=True)
+    return model, x, obs, params, memory, rng
+
+
 @pytest.mark.parametrize("scan", [False, True])
 def test_step_cache_gives_the_velocity_at_each_step(scan):
     """The step cache (the time token's keys and values at every sampler time, joined to the
     observation cache before the loop) gives, from its n-th entry alone, the velocity at the
     n-th time, with the last block's cross-attention weights; adaLN refuses it."""
-    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=4, num_heads=4, scan=scan)
-    rng = np.random.default_rng(3)
-    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
-    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
-    params = model.init(jax.random.key(0), x, jnp.zeros(2), obs)
-    memory = model.apply(params, None, None, obs, memory_only=True)
+    model, x, obs, params, memory, _ = _four_blocks_and_memory(scan, 3)
     taus = step_times(5)
     # the times euler_sample hands an indexed field: x_1[:, k] = dt * (tau_k / dt)
     seen = euler_sample(lambda z, tau, k: jnp.zeros_like(z).at[:, k].set(tau * 5.0),
@@ -151,12 +158,7 @@ def test_padded_step_cache_gives_the_same_velocity(scan):
     """The step cache's keys zero-padded to a multiple (``key_multiple``) and masked in every
     cross-attention: the velocity and the last block's weights (over the real keys) of the
     unpadded cache, to rounding; ``vit.attend`` with ``kv_len`` likewise ignores the padding."""
-    model = FlowTransformer(action_dim=17, chunk=30, width=32, depth=4, num_heads=4, scan=scan)
-    rng = np.random.default_rng(5)
-    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
-    obs = jnp.asarray(rng.normal(size=(2, 7, 12)), jnp.float32)
-    params = model.init(jax.random.key(0), x, jnp.zeros(2), obs)
-    memory = model.apply(params, None, None, obs, memory_only=True)
+    model, x, obs, params, memory, rng = _four_blocks_and_memory(scan, 5)
     taus = step_times(3)
     plain = model.apply(params, None, taus, None, memory=memory, step_memory=True)
     padded = model.apply(params, None, taus, None, memory=memory, step_memory=True,
