@@ -111,11 +111,11 @@ class Attention(nn.Module):
             return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o), None
         logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32)
         logits = logits / math.sqrt(hd)
+        if kv_len is not None:  # the padding keys join the mask
+            real = jnp.arange(k.shape[1]) < kv_len
+            mask = real if mask is None else mask & real
         if mask is not None:
             logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
-        if kv_len is not None:
-            logits = jnp.where(jnp.arange(k.shape[1]) < kv_len, logits,
-                               jnp.finfo(jnp.float32).min)
         w = jax.nn.softmax(logits, axis=-1)
         out = jnp.einsum("bhts,bshd->bthd", w.astype(self.dtype), v)
         out = nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(out)
