@@ -20,6 +20,9 @@
 #   F. the train step at batch 64, then 128, with the flat optimizer (bench_policy --flat): the
 #      aim is 1,500 images/s at 64 or the best batch that fits; 128 was cut at 5f7d03d (TF, 330);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
+#   K. the same at batch 1024: whether a larger batch lifts the step's rate (TK, 200);
+#   R. bench_train, the loop at batch 512: the flat optimizer, cuDNN attention ("auto") in all four
+#      transformers, 8 steps per dispatch, against the step alone (TR, 330);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
 #      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 125);
 #   W. B with XLA's command buffers off: whether the 5.1 s between the step's compile and its
@@ -67,6 +70,14 @@ want F && part F_train_flat "${TF:-330}" python -m experiments.bench_policy \
   ${BENCH_ARGS:-}
 want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-135}" \
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
+want K && OUT="$OUT/step" STAGES=D BATCHES=1024 VARIANTS="${VARIANTS:-flat_cudnn}" \
+  TD="${TK:-200}" part K_step_1024 "$(( ${TK:-200} + 15 ))" bash experiments/gpu_step.sh
+want R && part R_loop_512 "${TR:-330}" python -m experiments.bench_train \
+  --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" --config.train.init_on_host=True \
+  --config.train.batch_size=512 --config.optim.flat=True \
+  --config.model.clip_vision.attention_impl=auto --config.model.dino.attention_impl=auto \
+  --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto \
+  --dispatch=8 --seconds 4 --out "$OUT/bench_train_512.json" ${TRAIN_ARGS:-}
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1; shift
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-125}" \

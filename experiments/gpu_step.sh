@@ -6,8 +6,8 @@
 #   A. experiments/bench_startup.py at batch 256, 3 runs: python -m posa_jax.train to its first
 #      step with an empty cache, then twice warm (both load the train step's trace,
 #      posa_jax.trace_cache);
-#   D. experiments/bench_step.py, the flat optimizer (config.optim.flat), batch 512: compile,
-#      rate, kernels by class and by model scope (VARIANTS: bench_step's, default flat);
+#   D. experiments/bench_step.py, the flat optimizer (config.optim.flat), batch 512 (BATCHES):
+#      compile, rate, kernels by class and by model scope (VARIANTS: bench_step's, default flat);
 #   F. the same with XLA's Triton GEMMs off (--xla_gpu_enable_triton_gemm=false: cuBLAS);
 #   E. experiments/bench_policy.py, the paper config: the policy call at batch 1 and the train
 #      step at batch 64;
@@ -46,9 +46,9 @@ stage() {  # name limit command...
 want() { [[ " ${STAGES:-A D F} " == *" $1 "* ]]; }
 want A && stage A_startup "${TA:-230}" python -m experiments.bench_startup --config "$CFG" \
   $ARGS --runs 3 --cache "$CACHE" --out "$OUT/bench_startup.json"
-want D && stage D_step_512 "${TD:-180}" python -m experiments.bench_step --config "$CFG" \
-  $ARGS --variants "${VARIANTS:-flat}" --batches 512 --seconds 3 --profile_calls 4 \
-  --out "$OUT/bench_step_512.json"
+want D && stage "D_step_${BATCHES:-512}" "${TD:-180}" python -m experiments.bench_step \
+  --config "$CFG" $ARGS --variants "${VARIANTS:-flat}" --batches "${BATCHES:-512}" --seconds 3 \
+  --profile_calls 4 --out "$OUT/bench_step_${BATCHES:-512}.json"
 want F && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false" \
   stage F_step_512_cublas "${TF:-150}" python -m experiments.bench_step --config "$CFG" \
   $ARGS --variants flat --batches 512 --seconds 3 --profile_calls 4 \
