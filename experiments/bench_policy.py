@@ -212,6 +212,9 @@ def main():
                     "optimizer (config.optim.flat)")
     ap.add_argument("--key_multiple", type=int, default=1, help="the sampler's step-cache "
                     "keys zero-padded to this multiple before its loop (sample_actions)")
+    ap.add_argument("--token_multiple", type=int, default=0, help="config.model.token_multiple: "
+                    "0 pads an odd token sequence once before each transformer's blocks where "
+                    "its attention is cuDNN's, 1 pads around each attention call")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--compile_only", action="store_true", help="the policy calls compiled and "
                     "their kernels counted, not timed (e.g. the paper config on a CPU)")
@@ -226,6 +229,7 @@ def main():
     config = load_config(args.quick)
     config.train.compute_dtype = "bfloat16"
     config.optim.flat = bool(args.flat)
+    config.model.token_multiple = int(args.token_multiple)
     impl = "xla" if args.quick else args.attention
     cudnn_modules = [m for m in args.attention_modules.split(",") if m]
     if set(cudnn_modules) - set(ATTENTION_MODULES):
@@ -236,7 +240,7 @@ def main():
     dev = jax.devices()[0]
     res = dict(provenance(), config="tiny" if args.quick else "paper", attention_impl=impl,
                compile_only=bool(args.compile_only), optim_flat=bool(args.flat),
-               attention_modules=cudnn_modules,
+               token_multiple=int(args.token_multiple), attention_modules=cudnn_modules,
                batch_images_per_sample=2)
     print(json.dumps(res), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

@@ -7,7 +7,8 @@
 The variants (``VARIANTS``) switch ``config.optim.flat`` (the optimizer on one raveled
 vector), ``config.model.scan_layers`` (each transformer's blocks as one ``lax.scan``),
 the attention kernel of each transformer (``attention_impl``: XLA's or cuDNN's fused one: in
-all four, or in the two ViTs, ``_vits``) and ``config.model.fused_qkv`` (``_qkv``). For
+all four, or in the two ViTs, ``_vits``), ``config.model.fused_qkv`` (``_qkv``) and
+``config.model.token_multiple`` (``_pad_each``: 1, cuDNN's padding around every call). For
 each batch size and variant, with a persistent compile cache that starts empty (so every
 variant's step is a real compile, ``compiles.cache_hits`` 0, while the parameter init they
 share compiles once): the init, the train step jitted as ``posa_jax.train`` jits it with its
@@ -48,14 +49,16 @@ from posa_jax.training import make_optimizer, make_train_step
 from posa_jax.profiling import op_names, profile_calls
 
 # name -> (config.optim.flat, config.model.scan_layers, the transformers whose attention_impl is
-# cuDNN's (the others XLA's), config.model.fused_qkv)
+# cuDNN's (the others XLA's), config.model.fused_qkv, config.model.token_multiple)
 VITS = ("clip_vision", "dino")
-VARIANTS = {"per_leaf": (False, False, (), False), "flat": (True, False, (), False),
-            "flat_scan": (True, True, (), False), "flat_qkv": (True, False, (), True),
-            "flat_cudnn": (True, False, ATTENTION_MODULES, False),
-            "flat_cudnn_vits": (True, False, VITS, False),
-            "flat_cudnn_vits_qkv": (True, False, VITS, True),
-            "flat_cudnn_qkv": (True, False, ATTENTION_MODULES, True)}
+VARIANTS = {"per_leaf": (False, False, (), False, 0), "flat": (True, False, (), False, 0),
+            "flat_scan": (True, True, (), False, 0), "flat_qkv": (True, False, (), True, 0),
+            "flat_cudnn": (True, False, ATTENTION_MODULES, False, 0),
+            "flat_cudnn_vits": (True, False, VITS, False, 0),
+            "flat_cudnn_vits_qkv": (True, False, VITS, True, 0),
+            "flat_cudnn_qkv": (True, False, ATTENTION_MODULES, True, 0),
+            # cuDNN's padding around each attention call, as before token_multiple
+            "flat_cudnn_pad_each": (True, False, ATTENTION_MODULES, False, 1)}
 
 
 def main(argv=None):
@@ -82,7 +85,8 @@ def hlo_size(compiled) -> int | None:
 
 
 def run_variant(cfg, name: str, batch, args, log) -> dict:
-    cfg.optim.flat, cfg.model.scan_layers, fused_attention, cfg.model.fused_qkv = VARIANTS[name]
+    (cfg.optim.flat, cfg.model.scan_layers, fused_attention, cfg.model.fused_qkv,
+     cfg.model.token_multiple) = VARIANTS[name]
     for key in ATTENTION_MODULES:
         cfg.model[key].attention_impl = "cudnn" if key in fused_attention else "xla"
     validate_config(cfg)

@@ -16,11 +16,17 @@
 #      step cache's keys padded to 64 before the loop (--key_multiple 64: XLA's split-K padded
 #      them at every step at 5f7d03d), then with cuDNN in the flow too, then in the text tower
 #      too: cuDNN's padding is to an even length now, not 64 as when all four were slower
-#      (3a6611e) (TA s each, default 50);
+#      (3a6611e) (TA s each, default 50; the first TA1, 90);
 #   F. the train step at batch 64, then 128, with the flat optimizer (bench_policy --flat): the
 #      aim is 1,500 images/s at 64 or the best batch that fits; 128 was cut at 5f7d03d (TF, 330);
 #   S. gpu_step.sh stage D with VARIANTS (default flat_cudnn) at batch 512 (TS, 135);
 #   K. the same at batch 1024: whether a larger batch lifts the step's rate (TK, 200);
+#   X. gpu_step.sh stage D at 512, flat_cudnn (the tokens padded once before each
+#      transformer's blocks, config.model.token_multiple 0) against flat_cudnn_pad_each
+#      (cuDNN's padding around every attention call, 1), in one process (TX, 260);
+#   Y. the paper train step at batch 64 (per-leaf optimizer) with the tokens padded once, then
+#      around every call: the pads were about 11 of its 215 ms at 128 (e3a114a) (TY s each,
+#      170);
 #   R. bench_train, the loop at batch 512: the flat optimizer, cuDNN attention ("auto") in all four
 #      transformers, 8 steps per dispatch, against the step alone (TR, 330);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
@@ -56,8 +62,8 @@ want C && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+W
 want L && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true" \
   part L_policy_cublaslt "${TL:-70}" python -m experiments.bench_policy --only call1_qkv \
   --out "$OUT/bench_policy_cublaslt.json" ${BENCH_ARGS:-}
-if want A; then
-  part A_call_keys1 "${TA:-50}" python -m experiments.bench_policy --only call1_qkv \
+if want A; then  # the first compile on a fresh machine overran 50 s at e3a114a
+  part A_call_keys1 "${TA1:-90}" python -m experiments.bench_policy --only call1_qkv \
     --out "$OUT/bench_policy_call_keys1.json" ${BENCH_ARGS:-}
   for m in clip_vision,dino clip_vision,dino,flow clip_vision,dino,text,flow; do
     part "A_call_keys64_${m//,/_}" "${TA:-50}" python -m experiments.bench_policy \
@@ -78,6 +84,15 @@ want R && part R_loop_512 "${TR:-330}" python -m experiments.bench_train \
   --config.model.clip_vision.attention_impl=auto --config.model.dino.attention_impl=auto \
   --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto \
   --dispatch=8 --seconds 4 --out "$OUT/bench_train_512.json" ${TRAIN_ARGS:-}
+want X && mkdir -p "$OUT/step_x" && OUT="$OUT/step_x" STAGES=D VARIANTS=flat_cudnn,flat_cudnn_pad_each TD="${TX:-260}" \
+  part X_step_pad "$(( ${TX:-260} + 15 ))" bash experiments/gpu_step.sh
+if want Y; then
+  for m in 0 1; do
+    part "Y_train_tokens$m" "${TY:-170}" python -m experiments.bench_policy --only train \
+      --train-batches 64 --token_multiple $m --out "$OUT/bench_policy_train_tokens$m.json" \
+      ${BENCH_ARGS:-}
+  done
+fi
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1; shift
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-125}" \

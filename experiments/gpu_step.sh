@@ -8,7 +8,8 @@
 #      posa_jax.trace_cache);
 #   D. experiments/bench_step.py, the flat optimizer (config.optim.flat), batch 512 (BATCHES):
 #      compile, rate, kernels by class and by model scope (VARIANTS: bench_step's, default flat);
-#   F. the same with XLA's Triton GEMMs off (--xla_gpu_enable_triton_gemm=false: cuBLAS);
+#   F. D's first variant with XLA's Triton GEMMs off (--xla_gpu_enable_triton_gemm=false:
+#      cuBLAS);
 #   E. experiments/bench_policy.py, the paper config: the policy call at batch 1 and the train
 #      step at batch 64;
 #   B. experiments/bench_train.py at A's settings, its step from A's cache: the device step,
@@ -49,9 +50,10 @@ want A && stage A_startup "${TA:-230}" python -m experiments.bench_startup --con
 want D && stage "D_step_${BATCHES:-512}" "${TD:-180}" python -m experiments.bench_step \
   --config "$CFG" $ARGS --variants "${VARIANTS:-flat}" --batches "${BATCHES:-512}" --seconds 3 \
   --profile_calls 4 --out "$OUT/bench_step_${BATCHES:-512}.json"
+V=${VARIANTS:-flat}; FIRST=${V%%,*}
 want F && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false" \
   stage F_step_512_cublas "${TF:-150}" python -m experiments.bench_step --config "$CFG" \
-  $ARGS --variants flat --batches 512 --seconds 3 --profile_calls 4 \
+  $ARGS --variants "$FIRST" --batches 512 --seconds 3 --profile_calls 4 \
   --out "$OUT/bench_step_512_cublas.json"
 want E && stage E_policy_paper "${TE:-250}" python -m experiments.bench_policy \
   --only call1,train --train-batches 64 --out "$OUT/bench_policy.json"
@@ -62,7 +64,6 @@ want G && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_triton_gemm=false
   stage G_startup_cublas "${TG:-150}" python -m experiments.bench_startup --config "$CFG" \
   $ARGS --runs 1 --out "$OUT/bench_startup_cublas.json"
 NOTUNE=${UNTUNED_FLAGS:-"--xla_gpu_enable_triton_gemm=false --xla_gpu_autotune_level=0"}
-V=${VARIANTS:-flat}; FIRST=${V%%,*}
 want H && XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$NOTUNE" \
   stage H_startup_untuned "${TH:-150}" python -m experiments.bench_startup --config "$CFG" \
   $ARGS --runs 1 --out "$OUT/bench_startup_untuned.json"

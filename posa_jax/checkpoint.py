@@ -38,7 +38,8 @@ from posa_jax.config import ATTENTION_MODULES
 # resumed or loaded by a config that agrees on them.
 ARCH_SECTIONS = ("model",)
 # model keys that leave the parameters as they are: free to change on a resume
-ARCH_FREE = ("model.scan_layers", "model.fused_qkv") + tuple(  # how it is computed, not what
+# (how it is computed, not what)
+ARCH_FREE = ("model.scan_layers", "model.fused_qkv", "model.token_multiple") + tuple(
     f"model.{m}.attention_impl" for m in ATTENTION_MODULES)
 # keys outside the model that fix the checkpoint's layout -> the value a saved config without
 # the key was trained with

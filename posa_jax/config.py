@@ -114,6 +114,11 @@ def base_config() -> ml_collections.ConfigDict:
     # matmul over their kernels side by side (same parameter layout, same numbers to the
     # matmul's rounding: posa_jax.models.vit.fused_dense)
     m.fused_qkv = False
+    # the tokens each transformer appends once before its blocks (text, ViTs; the flow's
+    # memory), masked as keys and sliced off after: 0 pads an odd sequence by one where the
+    # attention is cuDNN's, so cuDNN runs unpadded inside (same numbers:
+    # posa_jax.models.vit.stream_padding); 1 leaves the padding to each attention call
+    m.token_multiple = 0
     m.text = text_config(vocab_size=258, context_length=77, width=32, depth=1, num_heads=2,
                          mlp_dim=64, embed_dim=32, eos_token_id=257)
     m.clip_vision = vit_config("clip", 32, 8, width=32, depth=1, num_heads=2, mlp_dim=64,

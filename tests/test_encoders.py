@@ -151,6 +151,53 @@ def test_padded_attention_matches_unpadded():
                                jax.nn.dot_product_attention(q, k, v), atol=0)
 
 
+def test_stream_padding_rule():
+    """One token for an odd length where the attention is cuDNN's, none otherwise (auto); a
+    forced multiple pads to it; a negative one is refused."""
+    bf16 = jnp.bfloat16
+    assert vit_lib.stream_padding(145, "cudnn", bf16) == 1
+    assert vit_lib.stream_padding(146, "cudnn", bf16) == 0
+    assert vit_lib.stream_padding(145, None, bf16) == 0
+    assert vit_lib.stream_padding(145, "auto", jnp.float32) == 0   # XLA's for float32
+    assert vit_lib.stream_padding(145, None, jnp.float32, 4) == 3
+    assert vit_lib.stream_padding(145, "cudnn", bf16, 1) == 0
+    with pytest.raises(ValueError, match="token_multiple must be >= 0"):
+        vit_lib.stream_padding(145, None, bf16, -1)
+
+
+@pytest.mark.parametrize("tower", ["clip", "dinov2", "text"])
+def test_tokens_padded_once_give_the_same_outputs_and_gradients(tower):
+    """A tower whose token sequence (17 patches and class, 7 ids) is padded once before its
+    blocks, the padding masked as keys and sliced off after them (what a cuDNN run does for an
+    odd length), gives the unpadded tower's outputs and parameter gradients."""
+    if tower == "text":
+        make = lambda m: tiny_text(token_multiple=m)  # noqa: E731
+        x = jnp.asarray([[48, 5, 6, 49, 49, 49, 49], [48, 7, 8, 9, 10, 49, 0]], jnp.int32)
+        n, keys = 7, ("tokens", "pooled", "embed")
+    else:
+        make = lambda m: tiny_vit(tower, token_multiple=m, embed_dim=8 * (tower == "clip"))  # noqa
+        x, n = images(2, 32, 32), 17
+        keys = ("patch_tokens", "cls") + (("embed",) if tower == "clip" else ())
+    params = make(1).init(KEY, x)
+
+    def loss(p, m):
+        out = make(m).apply(p, x)
+        return sum(jnp.sum(jnp.sin(out[k])) for k in keys), out
+
+    (ref, ref_out), g_ref = jax.value_and_grad(loss, has_aux=True)(params, 1)
+    (val, out), g = jax.value_and_grad(loss, has_aux=True)(params, 4)
+    for k in keys:
+        assert out[k].shape == ref_out[k].shape
+        np.testing.assert_allclose(out[k], ref_out[k], atol=2e-5)
+    np.testing.assert_allclose(val, ref, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-5)
+    # the blocks did run on the padded sequence: [2, 8 (n rounded up to 4), 16] tokens
+    padded = f"[2,{-(-n // 4) * 4},16]"
+    assert padded in str(jax.make_jaxpr(lambda p: loss(p, 4))(params))
+    assert padded not in str(jax.make_jaxpr(lambda p: loss(p, 1))(params))
+
+
 def test_normalize_images():
     px = np.array([[[[0, 255, 128]]]], np.uint8)  # [1, 1, 1, 3]
     out = vit_lib.normalize_images(px, vit_lib.CLIP_MEAN, vit_lib.CLIP_STD)

@@ -92,6 +92,40 @@ def test_flow_transformer_shapes_and_cross_attention(causal):
         model.apply(params, jnp.zeros((2, 29, 17)), tau, obs)
 
 
+@pytest.mark.parametrize("adaln", [False, True])
+def test_memory_padded_once_gives_the_same_velocity_and_gradients(adaln):
+    """The training memory (6 observation tokens and the time token: 7) padded once to 8, the
+    padding masked in every cross-attention (what a cuDNN run does for an odd memory), gives
+    the unpadded velocity, the last block's cross-attention weights over the 7 real keys, and
+    the same parameter gradients."""
+    make = lambda m: FlowTransformer(action_dim=17, chunk=30, width=32, depth=2,  # noqa: E731
+                                     num_heads=4, adaln=adaln, global_tokens=adaln,
+                                     token_multiple=m)
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(2, 30, 17)), jnp.float32)
+    tau = jnp.array([0.3, 0.8])
+    obs = jnp.asarray(rng.normal(size=(2, 6, 12)), jnp.float32)
+    params = make(1).init(jax.random.key(0), x, tau, obs)
+    if adaln:  # adaLN-Zero starts as the identity: give its gates something to pass
+        params = jax.tree.map(lambda a: a + 0.05 * jnp.cos(jnp.arange(a.size)).reshape(a.shape),
+                              params)
+
+    def loss(p, m):
+        v, inter = make(m).apply(p, x, tau, obs, mutable=["intermediates"])
+        return jnp.sum(jnp.sin(v)), (v, inter["intermediates"]["block1"]["cross_attn_weights"])
+
+    (ref, (v_ref, w_ref)), g_ref = jax.value_and_grad(loss, has_aux=True)(params, 1)
+    (val, (v, w)), g = jax.value_and_grad(loss, has_aux=True)(params, 2)
+    np.testing.assert_allclose(v, v_ref, atol=1e-5)
+    assert w[0].shape == w_ref[0].shape == (2, 30, 7)
+    np.testing.assert_allclose(w[0], w_ref[0], atol=1e-6)
+    np.testing.assert_allclose(val, ref, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert "[2,8,32]" in str(jax.make_jaxpr(lambda p: loss(p, 2))(params))
+    assert "[2,8,32]" not in str(jax.make_jaxpr(lambda p: loss(p, 1))(params))
+
+
 def test_observation_memory_cache_gives_the_uncached_velocity():
     """FlowTransformer.memory-style cache (memory_only=True once, then memory=...) computes the
     same velocity and cross-attention weights as the uncached call, on the same parameters."""

@@ -563,6 +563,31 @@ def test_fused_qkv_gives_the_same_loss_and_gradients(tiny):
         np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
 
 
+def test_tokens_padded_once_give_the_same_loss_and_gradients(tiny):
+    """``model.token_multiple``: the text, both ViTs and the flow's training memory pad their
+    tokens once before their blocks (forced here to multiples of 4, where a CPU would not
+    pad), masked as keys. The loss, every gradient and the sampled chunk are the unpadded
+    policy's to float rounding."""
+    config, model, params, batch = tiny
+    cfg = config.copy_and_resolve_references()
+    cfg.model.token_multiple = 4
+    padded = P.build_policy(cfg, ByteTokenizer(cfg.model.text.context_length)(
+        cfg.model.end_query)[0])
+    program = lambda m: str(jax.make_jaxpr(  # noqa: E731
+        lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])(params))
+    assert program(padded).count(" pad[") > program(model).count(" pad[")
+    loss = lambda m: jax.jit(lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])  # noqa
+    np.testing.assert_allclose(float(loss(padded)(params)), float(loss(model)(params)),
+                               rtol=1e-5)
+    g_ref, g = grads_of(model, params, batch), grads_of(padded, params, batch)
+    scale = tree_abs_max(g_ref)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, atol=1e-5 * scale, err_msg=jax.tree_util.keystr(path))
+    obs = {k: batch[k] for k in P.OBS_KEYS if k in batch}
+    chunks = [P.sample_actions(m, params, obs, jax.random.key(2)) for m in (model, padded)]
+    np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
+
+
 def test_the_end_query_is_encoded_from_its_tokens_up_to_eos(tiny):
     """``f_e`` comes from the end-effector query's ids up to its first EOS: the causal text
     tower pooled at the EOS gives the embedding of the query padded to the whole context."""

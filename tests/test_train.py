@@ -210,6 +210,9 @@ def test_bad_inputs(tmp_path, data_dir):
     # and the projections fused or not
     cfg.model.fused_qkv = not cfg.model.fused_qkv
     ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
+    # and the tokens padded once or in each attention
+    cfg.model.token_multiple = 1
+    ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})
     # so does another attention kernel (how the same attention is computed)
     cfg.model.clip_vision.attention_impl = cfg.model.flow.attention_impl = "cudnn"
     ckpt_lib.prepare_workdir(str(tmp_path / "w2"), cfg, {"note": "stats"})

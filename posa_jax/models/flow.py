@@ -35,10 +35,11 @@ head_dim]; ``__call__(x_tau, None, None, step_kv=entry n of it)`` is then the ve
 n-th time, with no time MLP, time-token projections or concatenation inside the sampler's loop
 (the same numbers again; without adaLN, whose condition is the time's embedding). Its keys may
 be zero-padded to a multiple (``key_multiple``), masked in every cross-attention: the same
-numbers to rounding, and no padding inside the loop. (On an H100 XLA's split-K padded each
-cross-attention's cached values and probabilities from 515 to 576 keys at every Euler step:
-16 of the paper call's 223 loop kernels at 5f7d03d. Whether 64 removes them there is not
-measured yet; on the CPU it adds 8 kernels a step, so the sampler's default is 1.)
+numbers to rounding, and no padding inside the loop. (On an H100, 64 removed XLA's 16 per-step
+split-K pads of the paper call's loop, 223 -> 207 kernels, e3a114a; its time against 1 is not
+measured on one machine yet, and on the CPU it adds 8 kernels a step, so the default is 1.)
+In training, a memory of odd length is padded once to an even one where the attention is
+cuDNN's (``vit.stream_padding``; ``token_multiple``), the padding masked in every block.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import attend, fused_dense, joined_dense, resolve_impl, scan_blocks
+from posa_jax.models.vit import (attend, fused_dense, joined_dense, pad_tokens, resolve_impl,
+                                 scan_blocks, stream_padding)
 
 
 def timestep_embedding(tau: jnp.ndarray, dim: int, max_period: float = 10_000.0) -> jnp.ndarray:
@@ -204,6 +206,7 @@ class FlowTransformer(nn.Module):
     scan: bool = False        # all blocks but the last as one lax.scan (vit.scan_blocks)
     attention_impl: str | None = None   # 'cudnn': the fused kernel (Attention)
     fused_qkv: bool = False   # the attentions' projections from one input as one matmul
+    token_multiple: int = 0   # the memory's keys padded once (vit.stream_padding)
     dtype: Any = jnp.float32
 
     def _block(self, i: int, **kw) -> DecoderBlock:
@@ -267,9 +270,14 @@ class FlowTransformer(nn.Module):
                 g = obs_tokens[:, -self.global_tokens:].reshape(b, -1)
                 cond = cond + nn.Dense(d, dtype=self.dtype, name="cond_proj")(g)
         mem_t = self._time_token(temb, mem_norm, mem_pos)
-        mem = mem_t if memory is not None else jnp.concatenate(
-            [mem_t.astype(mem_obs.dtype), mem_obs], axis=1)
-        return self._velocity(x_tau, mem, cond, memory, deterministic)
+        if memory is not None:
+            return self._velocity(x_tau, mem_t, cond, memory, deterministic)
+        mem = jnp.concatenate([mem_t.astype(mem_obs.dtype), mem_obs], axis=1)
+        # an odd memory padded once here, not around each block's cross-attention
+        n = mem.shape[1]
+        extra = stream_padding(n, self.attention_impl, self.dtype, self.token_multiple)
+        return self._velocity(x_tau, pad_tokens(mem, extra), cond, None, deterministic,
+                              kv_len=n if extra else None)
 
     def _memory_pos(self, num_obs: int) -> jnp.ndarray:
         """The memory's position table [1 + num_obs, D]: the time token's row, then the

@@ -203,10 +203,12 @@ class PosAPolicy(nn.Module):
     def setup(self):
         m, lo = self.config.model, self.config.loss
         scan, fused = m.scan_layers, bool(m.get("fused_qkv", False))
-        self.text = TextEncoder(**m.text, scan=scan, fused_qkv=fused, dtype=self.dtype)
-        self.clip_vision = ViT(**m.clip_vision, scan=scan, fused_qkv=fused, dtype=self.dtype)
+        kw = dict(scan=scan, fused_qkv=fused, token_multiple=int(m.get("token_multiple", 0)),
+                  dtype=self.dtype)
+        self.text = TextEncoder(**m.text, **kw)
+        self.clip_vision = ViT(**m.clip_vision, **kw)
         if m.vision_backbone == "dino":
-            self.dino = ViT(**m.dino, scan=scan, fused_qkv=fused, dtype=self.dtype)
+            self.dino = ViT(**m.dino, **kw)
         self.num_queries = 2 if lo.use_end_branch else 1
         self.anchor_head = AnchorHead(m.anchor.dim, m.anchor.num_heads, self.num_queries,
                                       m.anchor.bias_init, dtype=self.dtype)
@@ -219,9 +221,8 @@ class PosAPolicy(nn.Module):
         q_c = self.num_queries * m.num_cameras
         global_tokens = (1 + int(m.state_token) + q_c * int(m.keypoints) + int(m.oracle)
                          + int(m.grasp_head))  # all but the visual ones
-        self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk, dtype=self.dtype,
-                                    global_tokens=global_tokens, scan=scan, fused_qkv=fused,
-                                    **m.flow)
+        self.flow = FlowTransformer(actions_lib.chunk_width(m), m.chunk,
+                                    global_tokens=global_tokens, **kw, **m.flow)
         if m.keypoints:
             self.keypoint_proj = nn.Dense(w, dtype=self.dtype)
             self.keypoint_embed = self.param("keypoint_embed", nn.initializers.normal(0.02),

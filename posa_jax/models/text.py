@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import Block, run_blocks
+from posa_jax.models.vit import Block, pad_tokens, run_blocks, stream_padding
 
 
 ONE_HOT_VOCAB = 4096  # vocabularies up to this size embed by a one-hot matmul (TokenEmbed)
@@ -71,6 +71,7 @@ class TextEncoder(nn.Module):
     attention_impl: str | None = None
     scan: bool = False        # the blocks as one lax.scan (posa_jax.models.vit.scan_blocks)
     fused_qkv: bool = False   # each block's q, k, v as one matmul (vit.fused_dense)
+    token_multiple: int = 0   # the tokens padded once before the blocks (vit.stream_padding)
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -88,10 +89,11 @@ class TextEncoder(nn.Module):
         x = TokenEmbed(self.vocab_size, self.width, dtype, name="token_embedding")(token_ids)
         pos = self.param("pos_embedding", init, (self.context_length, self.width), jnp.float32)
         x = x + pos[:length].astype(dtype)[None]
+        extra = stream_padding(length, self.attention_impl, dtype, self.token_multiple)
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, self.mlp_act,  # noqa: E731
                                    self.layer_norm_eps, None, True, self.attention_impl, dtype,
-                                   self.fused_qkv, **kw)
-        x = run_blocks(self, block, self.depth, x, self.scan)
+                                   self.fused_qkv, length if extra else None, **kw)
+        x = run_blocks(self, block, self.depth, pad_tokens(x, extra), self.scan)[:, :length]
         x = nn.LayerNorm(self.layer_norm_eps, dtype=dtype, name="final_norm")(x)
 
         first_eos = jnp.argmax(token_ids == self.eos_token_id, axis=-1)  # [B]

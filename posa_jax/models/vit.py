@@ -32,6 +32,10 @@ every shape (its training path refuses the odd lengths of a ViT, 197 or 257 toke
 H100's jax 0.11): ``attend`` then retries with the queries and the keys each zero-padded to
 an even length, then to a multiple of 64, the padding masked out of the keys, and if cuDNN
 refuses all of them, runs XLA's attention, with a warning naming the shape either way.
+So that this padding is not redone around every call, a ViT or text tower whose attention
+resolves to cuDNN pads its odd token sequence by one token once, before its blocks
+(``stream_padding``; ``token_multiple`` forces it either way), masks that token out of every
+attention's keys, and slices it off after the blocks: the real tokens' numbers are the same.
 """
 
 from __future__ import annotations
@@ -128,6 +132,24 @@ def _padded_attention(q, k, v, causal: bool, impl: str | None, multiple: int = 6
 # its training path refuses odd lengths (145, 65, 77, 135 and 197 tokens), so one token of
 # padding should serve; 64 is the tile every version takes
 PAD_MULTIPLES = (2, 64)
+
+
+def stream_padding(n: int, impl: str | None, dtype, multiple: int = 0) -> int:
+    """Tokens to append once to a sequence of ``n``, before a transformer's blocks, so that its
+    attentions take it as it is (the padding masked as keys, sliced off at the end) instead of
+    ``attend`` padding q, k and v around every call: ``multiple`` 0 (auto) pads an odd ``n`` by
+    one where ``impl`` resolves to cuDNN's kernel (its training path refuses odd lengths), 1
+    never pads, m > 1 pads to a multiple of m."""
+    if multiple < 0:
+        raise ValueError(f"token_multiple must be >= 0 (0: auto), got {multiple}")
+    if multiple == 0:
+        multiple = 2 if resolve_impl(impl, dtype) == "cudnn" else 1
+    return -n % multiple
+
+
+def pad_tokens(x: jax.Array, extra: int) -> jax.Array:
+    """x [B, N, D] -> [B, N + extra, D], the new tokens zeros."""
+    return jnp.pad(x, ((0, 0), (0, extra), (0, 0))) if extra else x
 
 
 def resolve_impl(impl: str | None, dtype) -> str | None:
@@ -253,6 +275,7 @@ class Attention(nn.Module):
     attention_impl: str | None = None
     dtype: Any = jnp.float32
     fused_qkv: bool = False
+    kv_len: int | None = None  # only the first kv_len tokens are real keys (stream_padding)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -262,7 +285,7 @@ class Attention(nn.Module):
         heads = lambda t: t.reshape(b, n, self.num_heads, d // self.num_heads)  # noqa: E731
         q, k, v = (heads(t) for t in fused_dense(self, ("q", "k", "v"), x, d, self.dtype,
                                                  self.fused_qkv))
-        o = attend(q, k, v, self.causal, self.attention_impl)
+        o = attend(q, k, v, self.causal, self.attention_impl, self.kv_len)
         return nn.Dense(d, dtype=self.dtype, name="out")(o.reshape(b, n, d))
 
 
@@ -294,13 +317,14 @@ class Block(nn.Module):
     attention_impl: str | None = None
     dtype: Any = jnp.float32
     fused_qkv: bool = False
+    kv_len: int | None = None  # only the first kv_len tokens are real keys (stream_padding)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
         norm = lambda name: nn.LayerNorm(self.layer_norm_eps, dtype=self.dtype, name=name)  # noqa
         h = Attention(self.num_heads, self.causal, self.attention_impl, self.dtype,
-                      self.fused_qkv, name="attn")(norm("norm1")(x))
+                      self.fused_qkv, self.kv_len, name="attn")(norm("norm1")(x))
         if self.layer_scale_init is not None:
             h = LayerScale(self.layer_scale_init, self.dtype, name="ls1")(h)
         x = x + h
@@ -342,6 +366,7 @@ class ViT(nn.Module):
     attention_impl: str | None = None
     scan: bool = False        # the blocks as one lax.scan (scan_blocks)
     fused_qkv: bool = False   # each block's q, k, v as one matmul (fused_dense)
+    token_multiple: int = 0   # the tokens padded once before the blocks (stream_padding)
     dtype: Any = jnp.float32
 
     def _check(self, images: jax.Array) -> tuple[int, int]:
@@ -380,10 +405,13 @@ class ViT(nn.Module):
         if clip:
             x = nn.LayerNorm(eps, dtype=dtype, name="pre_norm")(x)
 
+        n = x.shape[1]
+        extra = stream_padding(n, self.attention_impl, dtype, self.token_multiple)
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, act, eps,  # noqa: E731
                                    None if clip else self.layer_scale_init, False,
-                                   self.attention_impl, dtype, self.fused_qkv, **kw)
-        x = run_blocks(self, block, self.depth, x, self.scan)
+                                   self.attention_impl, dtype, self.fused_qkv,
+                                   n if extra else None, **kw)
+        x = run_blocks(self, block, self.depth, pad_tokens(x, extra), self.scan)[:, :n]
 
         final_norm = nn.LayerNorm(eps, dtype=dtype, name="final_norm")
         if clip:
