@@ -95,10 +95,12 @@ def ema_update(ema, params, decay: float, step):
     return unravel(d * flat_e + (1.0 - d) * flat_p)
 
 
-def grad_norm(grads) -> jax.Array:
-    """The global L2 norm, as one reduction over the raveled leaves (not one a leaf)."""
-    flat, _ = jax.flatten_util.ravel_pytree(grads)
-    return jnp.sqrt(jnp.sum(jnp.square(flat.astype(jnp.float32))))
+def grad_norm(grads, flat: bool = True) -> jax.Array:
+    """The global L2 norm, computed as the optimizer's clip computes its own (optax's squared
+    norm, over the raveled leaves with ``flat``, per leaf otherwise), so that the compiler
+    merges the two (HLO CSE) instead of reducing, and raveling, the gradients twice."""
+    tree = jax.flatten_util.ravel_pytree(grads)[0] if flat else grads
+    return jnp.sqrt(optax.tree.norm(tree, squared=True)).astype(jnp.float32)
 
 
 def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
@@ -120,7 +122,7 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
         (loss, metrics), grads = grad_fn(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = dict(metrics, grad_norm=grad_norm(grads), lr=schedule(state.step),
+        metrics = dict(metrics, grad_norm=grad_norm(grads, bool(config.optim.flat)), lr=schedule(state.step),
                        anchor_stage=1.0 - action_weight)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         ema = None if state.ema is None else ema_update(

@@ -225,7 +225,8 @@ def test_flat_optimizer_matches_the_per_leaf_one(tiny):
         assert leaves_flat < 10 < leaves_ref
         for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
             np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(grad_norm(grads), optax.tree.norm(grads), rtol=1e-5)
+    for flat in (True, False):
+        np.testing.assert_allclose(grad_norm(grads, flat), optax.tree.norm(grads), rtol=1e-5)
     step = jnp.asarray(7)
     d = min(0.999, 8 / 17)
     want = jax.tree.map(lambda e, p: d * e + (1 - d) * p, grads, params)
