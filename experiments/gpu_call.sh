@@ -26,7 +26,7 @@
 #      (cuDNN's padding around every attention call, 1), in one process (TX, 260);
 #   Y. the paper train step at batch 64 (per-leaf optimizer) with the tokens padded once, then
 #      around every call: the pads were about 11 of its 215 ms at 128 (e3a114a) (TY s each,
-#      170);
+#      200);
 #   R. bench_train, the loop at batch 512: the flat optimizer, cuDNN attention ("auto") in all four
 #      transformers, 8 steps per dispatch, against the step alone (TR, 330);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
@@ -88,7 +88,7 @@ want X && mkdir -p "$OUT/step_x" && OUT="$OUT/step_x" STAGES=D VARIANTS=flat_cud
   part X_step_pad "$(( ${TX:-260} + 15 ))" bash experiments/gpu_step.sh
 if want Y; then
   for m in 0 1; do
-    part "Y_train_tokens$m" "${TY:-170}" python -m experiments.bench_policy --only train \
+    part "Y_train_tokens$m" "${TY:-200}" python -m experiments.bench_policy --only train \
       --train-batches 64 --token_multiple $m --out "$OUT/bench_policy_train_tokens$m.json" \
       ${BENCH_ARGS:-}
   done
