@@ -30,7 +30,7 @@
 #   R. bench_train, the loop at batch 512: the flat optimizer, cuDNN attention ("auto") in all four
 #      transformers, 8 steps per dispatch, against the step alone (TR, 330);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
-#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 125);
+#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 200: it took 170 s at e3a114a);
 #   W. B with XLA's command buffers off: whether the 5.1 s between the step's compile and its
 #      first result (at 5f7d03d) is the CUDA graphs' capture at the first run (TW);
 #   T. B with --xla_gpu_enable_llvm_module_compilation_parallelism=true: the LLVM modules
@@ -95,7 +95,7 @@ if want Y; then
 fi
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1; shift
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-125}" \
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$*" part "$name" "${TW:-200}" \
     python -m experiments.bench_startup --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" \
     --config.train.init_on_host=True --config.train.batch_size=256 --runs 1 \
     --out "$OUT/bench_$name.json"
