@@ -30,7 +30,8 @@
 #   R. bench_train, the loop at batch 512: the flat optimizer, cuDNN attention ("auto") in all four
 #      transformers, 8 steps per dispatch, against the step alone (TR, 330);
 #   B. the cold start (bench_startup: python -m posa_jax.train to its first step, empty
-#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 200: it took 170 s at e3a114a);
+#      cache, sim_grasp at 256, the init on the host), XLA's flags as they are (TW s, 200;
+#      the process took 170 s at e3a114a);
 #   W. B with XLA's command buffers off: whether the 5.1 s between the step's compile and its
 #      first result (at 5f7d03d) is the CUDA graphs' capture at the first run (TW);
 #   T. B with --xla_gpu_enable_llvm_module_compilation_parallelism=true: the LLVM modules
