@@ -199,7 +199,7 @@ def test_freeze_keeps_module_fixed(tiny):
 
 
 def test_flat_optimizer_matches_the_per_leaf_one(tiny):
-    """``optim.flat`` (the clip and AdamW on one raveled vector, the default) gives the per-leaf
+    """``optim.flat`` (the clip and AdamW on one raveled vector, off by default) gives the per-leaf
     optimizer's updates to float rounding, with and without frozen modules; its state is a
     few vectors, not a tree of hundreds of leaves. The flat EMA step is the per-leaf formula."""
     import optax
