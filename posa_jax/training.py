@@ -100,7 +100,7 @@ def grad_norm(grads, flat: bool = True) -> jax.Array:
     norm, over the raveled leaves with ``flat``, per leaf otherwise), so that the compiler
     merges the two (HLO CSE) instead of reducing, and raveling, the gradients twice."""
     tree = jax.flatten_util.ravel_pytree(grads)[0] if flat else grads
-    return jnp.sqrt(optax.tree.norm(tree, squared=True)).astype(jnp.float32)
+    return jnp.sqrt(optax.tree.norm(tree, squared=True))
 
 
 def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
@@ -122,7 +122,8 @@ def make_train_step(model: PosAPolicy, config, tx: optax.GradientTransformation
         (loss, metrics), grads = grad_fn(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = dict(metrics, grad_norm=grad_norm(grads, bool(config.optim.flat)), lr=schedule(state.step),
+        metrics = dict(metrics, grad_norm=grad_norm(grads, bool(config.optim.flat)),
+                       lr=schedule(state.step),
                        anchor_stage=1.0 - action_weight)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         ema = None if state.ema is None else ema_update(

@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from posa_jax.models.vit import Block, pad_tokens, run_blocks, stream_padding
+from posa_jax.models.vit import Block, run_blocks, stream_padding
 
 
 ONE_HOT_VOCAB = 4096  # vocabularies up to this size embed by a one-hot matmul (TokenEmbed)
@@ -89,11 +89,11 @@ class TextEncoder(nn.Module):
         x = TokenEmbed(self.vocab_size, self.width, dtype, name="token_embedding")(token_ids)
         pos = self.param("pos_embedding", init, (self.context_length, self.width), jnp.float32)
         x = x + pos[:length].astype(dtype)[None]
-        extra = stream_padding(length, self.attention_impl, dtype, self.token_multiple)
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, self.mlp_act,  # noqa: E731
                                    self.layer_norm_eps, None, True, self.attention_impl, dtype,
-                                   self.fused_qkv, length if extra else None, **kw)
-        x = run_blocks(self, block, self.depth, pad_tokens(x, extra), self.scan)[:, :length]
+                                   self.fused_qkv, **kw)
+        pad = stream_padding(length, self.attention_impl, dtype, self.token_multiple)
+        x = run_blocks(self, block, self.depth, x, self.scan, pad)
         x = nn.LayerNorm(self.layer_norm_eps, dtype=dtype, name="final_norm")(x)
 
         first_eos = jnp.argmax(token_ids == self.eos_token_id, axis=-1)  # [B]

@@ -229,15 +229,22 @@ def scan_blocks(parent: nn.Module, block: nn.Module, names: Sequence[str], x: ja
     return x
 
 
-def run_blocks(parent: nn.Module, make_block, depth: int, x: jax.Array, scan: bool) -> jax.Array:
-    """``x`` through ``depth`` blocks named ``block_i``: ``make_block(**module_kwargs)`` builds
-    one; with ``scan`` (and more than one block) as one ``scan_blocks`` call, else unrolled."""
+def run_blocks(parent: nn.Module, make_block, depth: int, x: jax.Array, scan: bool,
+               pad: int = 0) -> jax.Array:
+    """``x`` [B, N, D] through ``depth`` blocks named ``block_i``: ``make_block(**module_kwargs)``
+    builds one; with ``scan`` (and more than one block) as one ``scan_blocks`` call, else
+    unrolled. ``pad`` (``stream_padding``): that many zero tokens appended first, masked as
+    every block's keys (``kv_len`` N) and sliced off after; the result is [B, N, D]."""
+    n = x.shape[1]
+    kw = {"kv_len": n} if pad else {}
+    x = pad_tokens(x, pad)
     names = [f"block_{i}" for i in range(depth)]
     if scan and depth > 1:
-        return scan_blocks(parent, make_block(parent=None), names, x)
-    for name in names:
-        x = make_block(name=name)(x)
-    return x
+        x = scan_blocks(parent, make_block(parent=None, **kw), names, x)
+    else:
+        for name in names:
+            x = make_block(name=name, **kw)(x)
+    return x[:, :n]
 
 
 def joined_dense(params, names: Sequence[str]) -> dict:
@@ -405,13 +412,11 @@ class ViT(nn.Module):
         if clip:
             x = nn.LayerNorm(eps, dtype=dtype, name="pre_norm")(x)
 
-        n = x.shape[1]
-        extra = stream_padding(n, self.attention_impl, dtype, self.token_multiple)
         block = lambda **kw: Block(self.num_heads, self.mlp_dim, act, eps,  # noqa: E731
                                    None if clip else self.layer_scale_init, False,
-                                   self.attention_impl, dtype, self.fused_qkv,
-                                   n if extra else None, **kw)
-        x = run_blocks(self, block, self.depth, pad_tokens(x, extra), self.scan)[:, :n]
+                                   self.attention_impl, dtype, self.fused_qkv, **kw)
+        pad = stream_padding(x.shape[1], self.attention_impl, dtype, self.token_multiple)
+        x = run_blocks(self, block, self.depth, x, self.scan, pad)
 
         final_norm = nn.LayerNorm(eps, dtype=dtype, name="final_norm")
         if clip:
