@@ -14,9 +14,13 @@ from posa_jax.training import init_train_state, make_optimizer, make_train_step
 from tests.synthetic import load_config, make_batch
 
 
-def build(config):
+def policy_of(config):
     tok = ByteTokenizer(config.model.text.context_length)
-    model = P.build_policy(config, tok(config.model.end_query)[0])
+    return P.build_policy(config, tok(config.model.end_query)[0])
+
+
+def build(config):
+    model = policy_of(config)
     params = P.init_params(model, jax.random.key(config.seed))
     return model, params
 
@@ -526,12 +530,40 @@ def test_scanned_layers_keep_the_parameter_tree(tiny):
     shapes = []
     for scan in (False, True):
         config.model.scan_layers = scan
-        tok = ByteTokenizer(config.model.text.context_length)
-        model = P.build_policy(config, tok(config.model.end_query)[0])
+        model = policy_of(config)
         assert model.clone().config.model.scan_layers == scan
         shapes.append(jax.eval_shape(lambda m=model: P.init_params(m, jax.random.key(0))))
     assert jax.tree.structure(shapes[0]) == jax.tree.structure(shapes[1])
     assert jax.tree.leaves(shapes[0]) == jax.tree.leaves(shapes[1])
+
+
+def _policy_with(config, **model_keys):
+    """The policy of ``config`` with ``config.model`` keys changed."""
+    cfg = config.copy_and_resolve_references()
+    for k, v in model_keys.items():
+        cfg.model[k] = v
+    return policy_of(cfg)
+
+
+def _loss_program(model, params, batch) -> str:
+    return str(jax.make_jaxpr(
+        lambda p: P.compute_loss(model, p, batch, jax.random.key(1))[0])(params))
+
+
+def _assert_same_numbers(model, other, params, batch, caches):
+    """``other`` computes ``model``'s numbers on the same params: the loss, every gradient leaf
+    and the sampled chunk (with the memory cache on and off, ``caches``), to float rounding."""
+    loss = lambda m: jax.jit(lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])  # noqa
+    np.testing.assert_allclose(float(loss(other)(params)), float(loss(model)(params)), rtol=1e-5)
+    g_ref, g = grads_of(model, params, batch), grads_of(other, params, batch)
+    scale = tree_abs_max(g_ref)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, atol=1e-5 * scale, err_msg=jax.tree_util.keystr(path))
+    obs = {k: batch[k] for k in P.OBS_KEYS if k in batch}
+    for cache in caches:
+        chunks = [P.sample_actions(m, params, obs, jax.random.key(2), cache_memory=cache)
+                  for m in (model, other)]
+        np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
 
 
 def test_fused_qkv_gives_the_same_loss_and_gradients(tiny):
@@ -541,27 +573,13 @@ def test_fused_qkv_gives_the_same_loss_and_gradients(tiny):
     its gradients (every leaf, the q/k/v kernels included) agree to float rounding; the
     policy's sampler gives the same chunk (the memory cache path too)."""
     config, model, params, batch = tiny
-    fused_cfg = config.copy_and_resolve_references()
-    fused_cfg.model.fused_qkv = True
-    tok = ByteTokenizer(fused_cfg.model.text.context_length)
-    fused = P.build_policy(fused_cfg, tok(fused_cfg.model.end_query)[0])
+    fused = _policy_with(config, fused_qkv=True)
     shapes = jax.eval_shape(lambda: P.init_params(fused, jax.random.key(0)))
     assert jax.tree.structure(shapes) == jax.tree.structure(params)
     # the fused path really runs: its program has fewer matmuls
-    count = lambda m: str(jax.make_jaxpr(  # noqa: E731
-        lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])(params)).count("dot_general")
-    assert count(fused) < count(model)
-    loss = lambda m: jax.jit(lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])  # noqa
-    np.testing.assert_allclose(float(loss(fused)(params)), float(loss(model)(params)), rtol=1e-5)
-    g_ref, g = grads_of(model, params, batch), grads_of(fused, params, batch)
-    scale = tree_abs_max(g_ref)
-    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref)):
-        np.testing.assert_allclose(a, b, atol=1e-5 * scale, err_msg=jax.tree_util.keystr(path))
-    obs = {k: batch[k] for k in P.OBS_KEYS if k in batch}
-    for cache in (True, False):
-        chunks = [P.sample_actions(m, params, obs, jax.random.key(2), cache_memory=cache)
-                  for m in (model, fused)]
-        np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
+    assert _loss_program(fused, params, batch).count("dot_general") < \
+        _loss_program(model, params, batch).count("dot_general")
+    _assert_same_numbers(model, fused, params, batch, caches=(True, False))
 
 
 def test_tokens_padded_once_give_the_same_loss_and_gradients(tiny):
@@ -570,23 +588,10 @@ def test_tokens_padded_once_give_the_same_loss_and_gradients(tiny):
     pad), masked as keys. The loss, every gradient and the sampled chunk are the unpadded
     policy's to float rounding."""
     config, model, params, batch = tiny
-    cfg = config.copy_and_resolve_references()
-    cfg.model.token_multiple = 4
-    padded = P.build_policy(cfg, ByteTokenizer(cfg.model.text.context_length)(
-        cfg.model.end_query)[0])
-    program = lambda m: str(jax.make_jaxpr(  # noqa: E731
-        lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])(params))
-    assert program(padded).count(" pad[") > program(model).count(" pad[")
-    loss = lambda m: jax.jit(lambda p: P.compute_loss(m, p, batch, jax.random.key(1))[0])  # noqa
-    np.testing.assert_allclose(float(loss(padded)(params)), float(loss(model)(params)),
-                               rtol=1e-5)
-    g_ref, g = grads_of(model, params, batch), grads_of(padded, params, batch)
-    scale = tree_abs_max(g_ref)
-    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref)):
-        np.testing.assert_allclose(a, b, atol=1e-5 * scale, err_msg=jax.tree_util.keystr(path))
-    obs = {k: batch[k] for k in P.OBS_KEYS if k in batch}
-    chunks = [P.sample_actions(m, params, obs, jax.random.key(2)) for m in (model, padded)]
-    np.testing.assert_allclose(chunks[1], chunks[0], atol=1e-5)
+    padded = _policy_with(config, token_multiple=4)
+    assert _loss_program(padded, params, batch).count(" pad[") > \
+        _loss_program(model, params, batch).count(" pad[")
+    _assert_same_numbers(model, padded, params, batch, caches=(True,))
 
 
 def test_the_end_query_is_encoded_from_its_tokens_up_to_eos(tiny):
