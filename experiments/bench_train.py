@@ -47,7 +47,7 @@ from posa_jax.provenance import provenance  # noqa: E402
 from posa_jax.tokenizer import make_tokenizer  # noqa: E402
 from posa_jax.train import (build_model_and_params, data_mesh, initial_state,  # noqa: E402
                              make_val_loss, open_data, random_params, resident_loader,
-                             shard_batch)
+                             shard_batch, unread_rows)
 from posa_jax.training import make_multi_step, make_optimizer, make_train_step  # noqa: E402
 from posa_jax.data.synthetic import write_dataset  # noqa: E402
 
@@ -178,7 +178,8 @@ def bench(args, overrides: list[str]):
 
     def loop(next_batch, fn=None, steps=1, read=True):
         """(steps/s, data-wait share) of posa_jax.train's loop over ``next_batch``: each
-        dispatch's loss read ``metrics_lag`` steps late (``read``; else only at the end);
+        dispatch's loss read ``metrics_lag`` steps late and never while it is the last one
+        queued (``unread_rows``; ``read``; else only at the end);
         ``fn`` takes ``steps`` per call."""
         fn = fn or step_fn
         waited, pending, n, t0 = 0.0, [], 0, time.perf_counter()
@@ -189,7 +190,7 @@ def bench(args, overrides: list[str]):
             box["state"], m = fn(box["state"], b)
             pending.append(m)
             n += steps
-            while read and len(pending) * steps > lag:
+            while read and len(pending) * steps > unread_rows(lag, steps):
                 np.asarray(pending.pop(0)["loss"])  # a copy to the host, no device op
         jax.block_until_ready(pending)
         for m in pending:
@@ -264,12 +265,15 @@ def bench(args, overrides: list[str]):
         result["multi_loop_samples_per_s"] = result["multi_loop_steps_per_s"] * bs
         result["multi_loop_vs_device_step"] = (result["multi_loop_steps_per_s"]
                                                / result["device_step_per_s"])
+        result["multi_loop_vs_multi_step"] = (result["multi_loop_steps_per_s"]
+                                              / result["device_multi_step_per_s"])
         save()
         log(f"{k} steps per dispatch (compiled in {result['compile_multi_step_s']:.1f} s): "
             f"alone {result['device_multi_step_per_s']:.1f} steps/s, loop "
             f"{result['multi_loop_steps_per_s']:.1f} steps/s "
             f"({result['multi_loop_samples_per_s']:.0f} samples/s), "
-            f"{100 * result['multi_loop_vs_device_step']:.0f}% of the one-step device rate")
+            f"{100 * result['multi_loop_vs_device_step']:.0f}% of the one-step device rate, "
+            f"{100 * result['multi_loop_vs_multi_step']:.0f}% of the scan alone")
     loader.close()
     log(f"wrote {args.out}")
 

@@ -220,7 +220,8 @@ def base_config() -> ml_collections.ConfigDict:
     t.shift_pixels = 0             # > 0: random-shift augmentation by up to this many pixels
     t.strict_resume = False        # True: stop at an unreadable checkpoint (no fallback)
     t.steps_per_dispatch = 1       # > 1: that many steps in one compiled lax.scan (fewer launches)
-    t.metrics_lag = 4              # steps the host queues before it reads a step's metrics
+    # steps the host queues before it reads a step's metrics (at least one dispatch's)
+    t.metrics_lag = 4
     t.init_on_host = False         # True: the random init compiled and run on the host's CPU
     return c
 

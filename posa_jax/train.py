@@ -480,8 +480,9 @@ def _train(config, workdir: str, progress: bool) -> dict:
     history_path = os.path.join(workdir, "train_history.json")
     history = ckpt_lib.read_json(history_path) if start and os.path.exists(history_path) else []
     history = [h for h in history if h["step"] <= start]
-    # metrics are read ``metrics_lag`` steps late (a non-finite loss is caught then), so the
-    # host queues that many steps ahead of the device
+    # metrics are read ``metrics_lag`` steps late, and never from the dispatch just queued
+    # (``unread_rows``; a non-finite loss is caught then), so the host queues that many steps
+    # ahead of the device
     lag = max(1, int(config.train.metrics_lag))
     pending: collections.deque = collections.deque()
 
@@ -529,7 +530,7 @@ def _train(config, workdir: str, progress: bool) -> dict:
                       file=sys.stderr)
             seen += n
             done = step = step + n
-            log_pending(lag)
+            log_pending(unread_rows(lag, n))
             out_of_time = 0 < config.train.max_seconds < time.time() - t0
             if done % config.train.checkpoint_every == 0 or done == total or out_of_time:
                 log_pending(0)
@@ -584,6 +585,16 @@ def dispatch_length(step: int, total: int, k: int, checkpoint_every: int) -> int
     if k <= 1 or step % k:
         return 1
     return k if step + k <= total and (step % checkpoint_every) + k <= checkpoint_every else 1
+
+
+def unread_rows(lag: int, n: int) -> int:
+    """Metric rows left unread after a dispatch of ``n`` steps: ``lag``, and never fewer than
+    the dispatch itself, so the host blocks on a dispatch's metrics only once the next one is
+    queued behind it. (At 8 steps per dispatch and a lag of 4, reading the dispatch just
+    queued made the host wait for it before it gathered and queued the next, so the device
+    idled in between; that loop ran at 90% of the scan alone on an H200,
+    results/gpu/call_h200_889d97c.)"""
+    return max(int(lag), int(n))
 
 
 def next_batches(loader, it, n: int) -> dict:

@@ -58,6 +58,31 @@ def test_dispatch_lengths_closed_form():
     assert {dispatch_length(s, 22, 1, 10) for s in range(22)} == {1}
 
 
+def test_the_loop_never_reads_the_dispatch_just_queued():
+    """The train loop's reads, replayed with its own rules (``dispatch_length``,
+    ``unread_rows``): between checkpoints the host reads only rows of dispatches that have
+    another queued behind them, at least ``lag`` steps late; at 1 step per dispatch the lag
+    is as configured."""
+    from posa_jax.train import dispatch_length, unread_rows
+    for k, lag in ((4, 2), (4, 4), (8, 4), (1, 4)):
+        pending, step, dispatch = [], 0, 0
+        while step < 40:
+            n = dispatch_length(step, 40, k, 20)
+            pending += [(dispatch, step + i) for i in range(n)]
+            step += n
+            keep = unread_rows(lag, n)
+            cut = max(0, len(pending) - keep)
+            read, pending = pending[:cut], pending[cut:]
+            assert all(d < dispatch for d, _ in read), (k, lag, step)
+            assert all(s < step - lag + 1 for _, s in read), (k, lag, step)
+            if k == 1:
+                assert len(pending) == min(lag, step % 20 or 20)
+            if step % 20 == 0:
+                pending = []  # a checkpoint reads everything
+            dispatch += 1
+    assert unread_rows(4, 8) == 8 and unread_rows(4, 1) == 4
+
+
 def test_a_larger_batch_keeps_the_schedule_in_samples():
     """lr x4 (linear) or x2 (sqrt), warm-ups / 4, EMA decay ^ 4 at batch 256 against a
     reference of 64; the result resolves to itself; no reference: nothing changes."""
