@@ -16,7 +16,9 @@ since the previous one), where its compile time went (``startup_compiles``: trac
 XLA's compiles and the cache's loads, ``posa_jax.compile_cache.CompileClock``) and the
 process's wall time. Each run's stderr is kept beside ``--out`` (``<out>_run<i>.log``); run
 with ``TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=$XLA_TIMER_VMODULE`` (``posa_jax.profiling``) and
-the JSON also sums XLA's own compile timers and HLO passes from it (``xla_log``).
+the JSON also sums XLA's own compile timers and HLO passes from it (``xla_log``). With
+``--steps`` beyond a few log intervals (``config.train.log_every``) each run also keeps
+``train``'s own loop rate, read from its ``train_history.json`` (``loop``).
 ``--config.<key>=<value>`` overrides reach every run (the JSON records them).
 """
 
@@ -31,6 +33,20 @@ import time
 
 from absl import app, flags
 from ml_collections import config_flags
+
+
+def loop_rates(history: list[dict], batch_size: int) -> dict | None:
+    """``train``'s own loop rate from its ``train_history.json`` rows: the median of the
+    logged intervals' ``steps_per_s`` and ``data_wait_frac``, the first interval (the first
+    dispatch's start) left out; None with fewer than two logged intervals."""
+    rows = [h for h in history if "steps_per_s" in h][1:]
+    if not rows:
+        return None
+    mid = sorted(h["steps_per_s"] for h in rows)[len(rows) // 2]
+    waits = sorted(h["data_wait_frac"] for h in rows)
+    return dict(intervals=len(rows), steps_per_s=mid, samples_per_s=mid * batch_size,
+                data_wait_frac=waits[len(waits) // 2],
+                steps_per_s_each=[round(h["steps_per_s"], 3) for h in rows])
 
 
 def summary_of(stdout: str) -> dict | None:
@@ -113,6 +129,10 @@ def bench(args, overrides: list[str]):
             save()
             raise SystemExit(f"[bench_startup] run {i} printed no summary (rc "
                              f"{proc.returncode}); its stderr's end is in {args.out}")
+        history = os.path.join(tmp, f"run{i}", "train_history.json")
+        if os.path.exists(history):
+            with open(history) as f:
+                run["loop"] = loop_rates(json.load(f), int(cfg.train.batch_size))
         run.update(first_step_seconds=summary["first_step_seconds"],
                    phases=startup_phases(summary["startup_seconds"]), loader=summary["loader"],
                    compiles=summary["startup_compiles"], traces=summary.get("traces"),
@@ -126,6 +146,12 @@ def bench(args, overrides: list[str]):
               f"{run['traces']}; the step " + ", ".join(
                   f"{k} at {v:.1f} s" for k, v in (run["step_compile"] or {}).items()),
               flush=True)
+        if run.get("loop"):
+            lp = run["loop"]
+            print(f"[bench_startup]   the loop: {lp['steps_per_s']:.1f} steps/s "
+                  f"({lp['samples_per_s']:.0f} samples/s), data wait "
+                  f"{100 * lp['data_wait_frac']:.0f}%, the median of {lp['intervals']} logged "
+                  "intervals", flush=True)
         timers = run["xla_log"]["timers"]
         if timers:
             print("[bench_startup]   XLA's timers: " + ", ".join(

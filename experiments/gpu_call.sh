@@ -50,6 +50,10 @@
 #      XLA's reductions (TQ);
 #   V. B with --xla_gpu_autotune_level=1: the GEMM autotuning without its buffer
 #      initialisation and correctness checks (4, the default, has both) (TW);
+#   Z. python -m posa_jax.train itself at R's settings (batch 512, the flat optimizer, cuDNN
+#      attention in all four transformers, 8 steps per dispatch, the split on the device) from
+#      an empty cache for ZSTEPS steps (default 2400), through bench_startup: the cold start
+#      and train's own logged loop rate, against R's bench_train loop (TZ s, default 330);
 #   B, W, T, V and G log XLA's compile timers and HLO passes; their JSON sums them (xla_log).
 #   STARTUP_CONFIG: B, W and T's config (a dry run on a CPU: configs/tiny.py).
 # Everything under OUT goes back as one archive, gpu_call.tgz (a call returns at most 8 files).
@@ -129,6 +133,13 @@ if want M; then
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$mflags" OUT="$OUT/step_m" STAGES=D VARIANTS=flat_cudnn \
     TD="${TQ:-150}" part M_step_flags "$(( ${TQ:-150} + 15 ))" bash experiments/gpu_step.sh
 fi
+want Z && part Z_train_512 "${TZ:-330}" python -m experiments.bench_startup \
+  --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" --config.train.init_on_host=True \
+  --config.train.batch_size=512 --config.optim.flat=True --config.data.loader=device \
+  --config.train.steps_per_dispatch=8 --config.train.log_every=200 \
+  --config.model.clip_vision.attention_impl=auto --config.model.dino.attention_impl=auto \
+  --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto \
+  --runs 1 --steps "${ZSTEPS:-2400}" --timeout "${TZ:-330}" --out "$OUT/bench_Z_train_512.json"
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1 vmod; shift
   vmod=$(python3 -c 'from posa_jax.profiling import XLA_TIMER_VMODULE as v; print(v)')
