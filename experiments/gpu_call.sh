@@ -98,11 +98,12 @@ want S && OUT="$OUT/step" STAGES=D VARIANTS="${VARIANTS:-flat_cudnn}" TD="${TS:-
   part S_step "$(( ${TS:-135} + 15 ))" bash experiments/gpu_step.sh
 want K && OUT="$OUT/step" STAGES=D BATCHES=1024 VARIANTS="${VARIANTS:-flat_cudnn}" \
   TD="${TK:-200}" part K_step_1024 "$(( ${TK:-200} + 15 ))" bash experiments/gpu_step.sh
-want R && part R_loop_512 "${TR:-330}" python -m experiments.bench_train \
-  --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" --config.train.init_on_host=True \
-  --config.train.batch_size=512 --config.optim.flat=True \
-  --config.model.clip_vision.attention_impl=auto --config.model.dino.attention_impl=auto \
-  --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto \
+# R's and Z's settings: batch 512, the flat optimizer, cuDNN attention in all four transformers
+AT_512=(--config "${STARTUP_CONFIG:-configs/sim_grasp.py}" --config.train.init_on_host=True
+  --config.train.batch_size=512 --config.optim.flat=True
+  --config.model.clip_vision.attention_impl=auto --config.model.dino.attention_impl=auto
+  --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto)
+want R && part R_loop_512 "${TR:-330}" python -m experiments.bench_train "${AT_512[@]}" \
   --dispatch=8 --seconds 4 --out "$OUT/bench_train_512.json" ${TRAIN_ARGS:-}
 want X && mkdir -p "$OUT/step_x" && OUT="$OUT/step_x" STAGES=D VARIANTS=flat_cudnn,flat_cudnn_pad_each TD="${TX:-260}" \
   part X_step_pad "$(( ${TX:-260} + 15 ))" bash experiments/gpu_step.sh
@@ -133,12 +134,8 @@ if want M; then
   XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$mflags" OUT="$OUT/step_m" STAGES=D VARIANTS=flat_cudnn \
     TD="${TQ:-150}" part M_step_flags "$(( ${TQ:-150} + 15 ))" bash experiments/gpu_step.sh
 fi
-want Z && part Z_train_512 "${TZ:-330}" python -m experiments.bench_startup \
-  --config "${STARTUP_CONFIG:-configs/sim_grasp.py}" --config.train.init_on_host=True \
-  --config.train.batch_size=512 --config.optim.flat=True --config.data.loader=device \
-  --config.train.steps_per_dispatch=8 --config.train.log_every=200 \
-  --config.model.clip_vision.attention_impl=auto --config.model.dino.attention_impl=auto \
-  --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto \
+want Z && part Z_train_512 "${TZ:-330}" python -m experiments.bench_startup "${AT_512[@]}" \
+  --config.data.loader=device --config.train.steps_per_dispatch=8 --config.train.log_every=200 \
   --runs 1 --steps "${ZSTEPS:-2400}" --timeout "${TZ:-330}" --out "$OUT/bench_Z_train_512.json"
 startup() {  # name, XLA flags: the cold start, sim_grasp at batch 256, the init on the host
   local name=$1 vmod; shift
