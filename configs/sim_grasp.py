@@ -23,13 +23,16 @@ def get_config():
     m = c.model
     m.image_size = 96
     m.relative_actions = True       # chunks relative to the observed state
-    m.text = text_config(258, 77, width=128, depth=2, num_heads=4, mlp_dim=512, embed_dim=128,
+    # heads of 64, as in the paper's ViT-B encoders: cuDNN's flash attention at head dim 32 ran
+    # the loop 8% slower at batch 512, and the CPU check trained no worse
+    # (experiments/results/gpu/call_h200_adc8847, experiments/results/heads_cpu_adc8847.json)
+    m.text = text_config(258, 77, width=128, depth=2, num_heads=2, mlp_dim=512, embed_dim=128,
                          eos_token_id=257)
     # CLIP-like patch 8 -> a 12x12 anchor grid (the paper's sigmas then cover several patches);
     # DINOv2-like patch 12 -> 8x8 refined tokens per camera.
-    m.clip_vision = vit_config("clip", 96, 8, width=128, depth=4, num_heads=4, mlp_dim=512,
+    m.clip_vision = vit_config("clip", 96, 8, width=128, depth=4, num_heads=2, mlp_dim=512,
                                embed_dim=128)
-    m.dino = vit_config("dinov2", 96, 12, width=128, depth=4, num_heads=4, mlp_dim=512)
+    m.dino = vit_config("dinov2", 96, 12, width=128, depth=4, num_heads=2, mlp_dim=512)
     # cuDNN's fused attention in the two ViTs on a GPU (XLA's elsewhere): the loop at batch
     # 512 ran at 13,466 samples/s with it on an H100 (experiments/results/gpu/step_h100_6e74ab6)
     m.clip_vision.attention_impl = m.dino.attention_impl = "auto"

@@ -46,7 +46,8 @@ def run_one(args, batch: int, workdir: str, overrides: list[str]) -> dict:
     t0 = time.time()
     log_path = os.path.join(workdir + ".log")
     with open(log_path, "a") as log:
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
+                            env=args.child_env).returncode
     if rc:
         raise SystemExit(f"[batch_parity] batch {batch} failed (rc {rc}); see {log_path}")
     with open(os.path.join(workdir, "train_history.json")) as f:
@@ -109,7 +110,18 @@ def _val_with_parts(model):
     return nn_jit(parts)
 
 
+def split_environments(environ) -> dict:
+    """The trainings' environment: ``environ`` as the caller gave it. Then ``environ`` itself
+    (this process's) stops JAX from preallocating most of a GPU. This process rejudges each
+    run's export while the next run trains in a child. With the default preallocation it
+    held 75% of the card (about 100 GiB of an H200), and the child's first allocations failed."""
+    child = dict(environ)
+    environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+    return child
+
+
 def main():
+    child_env = split_environments(os.environ)   # before anything imports jax
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", required=True)
     ap.add_argument("--data", required=True, help="the TFDS data dir every run trains on")
@@ -122,6 +134,7 @@ def main():
     ap.add_argument("--workdir", default="runs/batch_parity")
     ap.add_argument("--out", default="experiments/results/batch_parity.json")
     args, overrides = ap.parse_known_args()
+    args.child_env = child_env
     bad = [o for o in overrides if not o.startswith("--config.")]
     if bad:
         ap.error(f"unknown arguments {bad}: only --config.<key>=<value> overrides pass through")

@@ -50,8 +50,8 @@
 #      XLA's reductions (TQ);
 #   V. B with --xla_gpu_autotune_level=1: the GEMM autotuning without its buffer
 #      initialisation and correctness checks (4, the default, has both) (TW);
-#   H. R with two heads of 64 in CLIP, DINOv2 and the text tower in place of four of 32
-#      (cuDNN's attention was 6.5 of the step's 27.2 ms of kernels at head dim 32) (TR);
+#   H. R with four heads of 32 in CLIP, DINOv2 and the text tower, sim_grasp's shape until
+#      the H200 call at adc8847 ran the loop 8% faster with two of 64 (TR);
 #   Z. python -m posa_jax.train itself at R's settings (batch 512, the flat optimizer, cuDNN
 #      attention in all four transformers, 8 steps per dispatch, the split on the device) from
 #      an empty cache for ZSTEPS steps (default 2400), through bench_startup: the cold start
@@ -107,12 +107,12 @@ AT_512=(--config "${STARTUP_CONFIG:-configs/sim_grasp.py}" --config.train.init_o
   --config.model.text.attention_impl=auto --config.model.flow.attention_impl=auto)
 want R && part R_loop_512 "${TR:-330}" python -m experiments.bench_train "${AT_512[@]}" \
   --dispatch=8 --seconds 4 --out "$OUT/bench_train_512.json" ${TRAIN_ARGS:-}
-# H: R with two heads of 64 in the 128-wide towers (CLIP, DINOv2, the text) in place of four
-# of 32: cuDNN's flash kernels tile the head dimension by 64
-HD64=(--config.model.clip_vision.num_heads=2 --config.model.dino.num_heads=2
-  --config.model.text.num_heads=2)
-want H && part H_loop_512_hd64 "${TR:-330}" python -m experiments.bench_train "${AT_512[@]}" \
-  "${HD64[@]}" --dispatch=8 --seconds 4 --out "$OUT/bench_train_512_hd64.json" ${TRAIN_ARGS:-}
+# H: R with four heads of 32 in the 128-wide towers (CLIP, DINOv2, the text), sim_grasp's shape
+# before its two heads of 64
+HD32=(--config.model.clip_vision.num_heads=4 --config.model.dino.num_heads=4
+  --config.model.text.num_heads=4)
+want H && part H_loop_512_hd32 "${TR:-330}" python -m experiments.bench_train "${AT_512[@]}" \
+  "${HD32[@]}" --dispatch=8 --seconds 4 --out "$OUT/bench_train_512_hd32.json" ${TRAIN_ARGS:-}
 want X && mkdir -p "$OUT/step_x" && OUT="$OUT/step_x" STAGES=D VARIANTS=flat_cudnn,flat_cudnn_pad_each TD="${TX:-260}" \
   part X_step_pad "$(( ${TX:-260} + 15 ))" bash experiments/gpu_step.sh
 if want Y; then

@@ -320,3 +320,16 @@ def test_robustness_tables_from_diagnoses_on_disk(tmp_path, capsys):
     assert "against posa" in (tmp_path / "res" / "rob2.md").read_text()
     with pytest.raises(SystemExit, match=r"already holds variant\(s\) \['uniform'\]"):
         R.main(new("uniform", "3"))
+
+
+def test_batch_parity_trains_with_the_callers_memory_settings():
+    """The rejudging process does not preallocate the card; the trainings keep the caller's
+    environment (batch 512's first allocations failed while the rejudging held 75% of it)."""
+    from experiments.batch_parity import split_environments
+
+    environ = {"PATH": "/bin", "XLA_FLAGS": "--x"}
+    child = split_environments(environ)
+    assert child == {"PATH": "/bin", "XLA_FLAGS": "--x"}
+    assert environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    caller = {"XLA_PYTHON_CLIENT_PREALLOCATE": "true"}
+    assert split_environments(caller)["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
